@@ -206,6 +206,15 @@ class MavlinkConfig(Section):
     """Our own MAVLink system id, 1..255."""
     component_id: LinkId = 197
     """Our own MAVLink component id, 1..255."""
+    signing_key_file: str = ""
+    """File holding the MAVLink 2 signing key (64 hex digits = 32 bytes, as set on the flight controller
+    with SETUP_SIGNING); empty: no signing. With a key, everything sent is signed and unsigned input refused."""
+    imu_rate_hz: NonNegative = 100.0
+    """RAW_IMU rate requested from the flight controller, Hz; 0: request nothing, keep the FC's stream rate."""
+    pressure_rate_hz: NonNegative = 50.0
+    """SCALED_PRESSURE rate requested, Hz; 0: request nothing."""
+    attitude_rate_hz: NonNegative = 10.0
+    """ATTITUDE rate requested (the FC's own heading, a fallback at alignment), Hz; 0: request nothing."""
 
 
 class MarvelmindConfig(Section):
@@ -250,6 +259,8 @@ class FlowConfig(Section):
     """Calibration (paper eq. 10) ``v_ref = (v_f - bias) / scale_factor``: bias, m/s."""
     scale_factor: Positive = 1.0
     """Calibration (paper eq. 10): scale factor, dimensionless."""
+    rate_hz: Annotated[float, _in_range(1.0, 1000.0)] = 100.0
+    """Rate at which the daemon reads the sensor, Hz (one 3-byte read each, as recorded)."""
 
 
 class MagConfig(Section):
@@ -292,7 +303,10 @@ class RecordingConfig(Section):
     max_total_mb: PositiveInt = 2048
     """The oldest recordings are deleted to keep the directory below this size, megabytes."""
     flush_interval_s: Positive = 1.0
-    """Longest time recorded data stay buffered before they are written to the file, seconds."""
+    """Longest time recorded data stay buffered before they are written and fsynced, seconds (a crash
+    or power cut loses at most this much)."""
+    max_file_s: Positive = 3600.0
+    """A recording is also closed and the next one started after this long, seconds."""
 
     @field_validator("max_total_mb")
     @classmethod
@@ -301,6 +315,26 @@ class RecordingConfig(Section):
         if max_file_mb is not None and value < max_file_mb:
             raise ValueError(f"an integer >= max_file_mb ({max_file_mb})")
         return value
+
+
+class OutputConfig(Section):
+    """``[output]``: what the daemon sends to the flight controller (protocols.md section 4)."""
+
+    vision_rate_hz: Annotated[float, _in_range(1.0, 50.0)] = 30.0
+    """VISION_POSITION_ESTIMATE rate, Hz (ArduPilot drops samples closer than 20 ms; a lower IMU rate
+    lowers it: every message carries a new IMU sample)."""
+    speed_estimate: bool = True
+    """Also send VISION_SPEED_ESTIMATE (NED velocity), used by ArduPilot when EK3_SRC1_VELXY = 6."""
+    max_position_std_m: Positive = 2.0
+    """Stop sending while the horizontal position sigma exceeds this, metres (ArduPilot's failsafe acts)."""
+    max_solution_age_s: Positive = 0.5
+    """Stop sending when the filter's last solution is older than this (IMU lost, pipeline stalled), seconds."""
+    send_origin: bool = True
+    """Send [origin] as SET_GPS_GLOBAL_ORIGIN (and home) when the link comes up and after an FC reboot."""
+    statustext: bool = True
+    """Send mode changes and faults to the ground station as STATUSTEXT."""
+    health_interval_s: Positive = 10.0
+    """Period of the one-line health summary in the log, seconds."""
 
 
 Strategy = Literal["ahrs-ins", "flow-raw", "vel-raw", "vel-cali", "vel-cali-qc", "full"]
@@ -399,6 +433,7 @@ class Config(Section):
     mag: MagConfig = Field(default_factory=MagConfig)
     logging: LoggingConfig = Field(default_factory=LoggingConfig)
     recording: RecordingConfig = Field(default_factory=RecordingConfig)
+    output: OutputConfig = Field(default_factory=OutputConfig)
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
 
 

@@ -4,7 +4,7 @@ One ``mavutil.mavlink_connection`` per link (protocols.md section 6.2: never two
 endpoint), read without blocking the event loop: ``loop.add_reader`` on ``conn.fd`` (pymavlink
 reads are non-blocking), or a reader thread where there is no fd; never
 ``recv_match(blocking=True)``. Every received message goes to ``on_message(arrival_time, msg,
-raw_bytes)``, ``arrival_time`` being ``time.time()`` (s) when it was read and ``raw_bytes`` the
+raw_bytes)``, ``arrival_time`` being :func:`quadlocd.io.clock.now` (s) when it was read and ``raw_bytes`` the
 packet as received (for the recorder). Every packet sent goes to ``on_sent(time, raw_bytes)``.
 
 The connection always speaks MAVLink 2 with the ardupilotmega dialect: pymavlink would
@@ -50,6 +50,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from quadlocd.core.errors import DeviceGoneError
 from quadlocd.core.timebase import ClockQuality, FcClock
 from quadlocd.devices.reconnect import Backoff, Health, Reconnect
+from quadlocd.io import clock
 from quadlocd.protocols.mavlink import (
     MAVLink,
     MavMessage,
@@ -230,7 +231,7 @@ class AutopilotLink:
             raise error
         self._counters["sent"] += 1
         if self._on_sent is not None:
-            self._on_sent(time.time(), packet)
+            self._on_sent(clock.now(), packet)
         return packet
 
     async def run(self) -> None:
@@ -312,7 +313,7 @@ class AutopilotLink:
         conn = self._conn
         if conn is None:
             return
-        t, t_monotonic = time.time(), time.monotonic()
+        t, t_monotonic = clock.now(), time.monotonic()
         try:
             for _ in range(_MAX_MESSAGES_PER_WAKEUP):
                 msg = conn.recv_msg()
@@ -340,7 +341,7 @@ class AutopilotLink:
                 stop.wait(_READER_POLL_S)
                 continue
             try:
-                loop.call_soon_threadsafe(self._dispatch_if_current, conn, msg, time.time(), time.monotonic())
+                loop.call_soon_threadsafe(self._dispatch_if_current, conn, msg, clock.now(), time.monotonic())
             except RuntimeError:  # the event loop is closed
                 return
 
@@ -445,8 +446,8 @@ class AutopilotLink:
 
     async def _timesyncs(self) -> None:
         while True:
-            t, t_monotonic = time.time(), time.monotonic()
-            ts1 = time.time_ns()
+            t, t_monotonic = clock.now(), time.monotonic()
+            ts1 = round(t * 1e9)
             pending = self._timesync_pending
             for key in [k for k, (_, tm) in pending.items() if tm < t_monotonic - TIMESYNC_PENDING_S]:
                 del pending[key]

@@ -4,7 +4,7 @@ Every chunk read from the port goes, as read, to ``on_bytes(t, data)`` (the reco
 in TUNNEL 0xA001) and into one :class:`~quadlocd.protocols.marvelmind.MarvelmindDecoder` that
 lives as long as the session, across reconnects, exactly as replay feeds the recorded chunks
 to one decoder; so the daemon and a replay of its recording see the same frames. A frame's
-event time is the arrival time (``time.time()``, s) of the read that completed it minus the
+event time is the arrival time (:func:`quadlocd.io.clock.now`, s) of the read that completed it minus the
 configured latency.
 
 When the device disappears (read error, end of file, the path vanishing: a USB unplug) the

@@ -16,7 +16,7 @@ helps), repeated restarts without a valid read, or any other bus error close the
 reopen it with the backoff of :mod:`quadlocd.devices.reconnect`.
 
 Every completed read, discarded or not, goes to ``on_read(t, raw3)`` as read (the recorder
-wraps it in TUNNEL 0xA002); ``t`` is ``time.time()`` (s) when the read returned. Valid reads
+wraps it in TUNNEL 0xA002); ``t`` is :func:`quadlocd.io.clock.now` (s) when the read returned. Valid reads
 become :class:`~quadlocd.core.events.FlowEvent` through :class:`FlowAverager`, whose output is
 a function of the reads and their times only, so a replay of the recorded reads through the
 same averager gives the same events.
@@ -35,6 +35,7 @@ import structlog
 from quadlocd.core.errors import DecodeError, DeviceGoneError
 from quadlocd.core.events import FlowEvent
 from quadlocd.devices.reconnect import Backoff, Health, Reconnect
+from quadlocd.io import clock
 from quadlocd.io.i2c import Bus, I2cWorker, i2c_read, i2c_write, is_nack
 from quadlocd.protocols.sfm3000 import (
     CMD_SERIAL_NUMBER,
@@ -100,7 +101,7 @@ class FlowAverager:
 
 @dataclass(frozen=True, slots=True)
 class _Read:
-    """One completed read: ``time.time()`` and ``time.monotonic()`` (s) when it returned, the bytes."""
+    """One completed read: :func:`~quadlocd.io.clock.now` and ``time.monotonic()`` (s) when it returned, the bytes."""
 
     t: float
     t_monotonic: float
@@ -129,7 +130,7 @@ def _read_retrying(bus: Bus, address: int, length: int, attempts: int) -> tuple[
             nacks += 1
             time.sleep(SAMPLE_PERIOD_S)
             continue
-        return _Read(time.time(), time.monotonic(), data), nacks
+        return _Read(clock.now(), time.monotonic(), data), nacks
     return None, nacks
 
 

@@ -6,7 +6,7 @@ the event loop's reader, does the reads because ``loop://`` has no file descript
 because the thread stamps each read the moment it returns, however busy the loop is.
 
 Every read is delivered as a :class:`Chunk`: the bytes and the time the read returned, both
-as ``time.time()`` (s, UNIX: the estimation time base) and ``time.monotonic()`` (s, for
+as :func:`quadlocd.io.clock.now` (s, UNIX: the estimation time base) and ``time.monotonic()`` (s, for
 health and ages). The port counts as gone (:class:`~quadlocd.core.errors.DeviceGoneError`
 from :meth:`SerialPort.read`) on a read error, on end of file (a closed socket, a hung-up
 pty, an unplugged USB device) and, for a path, when the path no longer leads to the device
@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import serial
 
 from quadlocd.core.errors import DeviceGoneError
+from quadlocd.io import clock
 
 POLL_S = 0.05
 """Read timeout of the reader thread, s: how often a silent port checks its path and stop flag."""
@@ -35,7 +36,7 @@ MAX_CHUNK = 4096
 
 @dataclass(frozen=True, slots=True)
 class Chunk:
-    """Bytes from one read; ``t`` = ``time.time()`` and ``t_monotonic`` = ``time.monotonic()`` (s) when it returned."""
+    """Bytes from one read, stamped when it returned: ``t`` by :func:`~quadlocd.io.clock.now`, ``t_monotonic``."""
 
     t: float
     t_monotonic: float
@@ -140,7 +141,7 @@ class SerialPort:
                             self._post(DeviceGoneError(f"{self.url}: {lost}"))
                             return
                         continue
-                    t, t_monotonic = time.time(), time.monotonic()
+                    t, t_monotonic = clock.now(), time.monotonic()
                     data = first
                     # take what is already there (pyserial's socket:// counts only 0 or 1 waiting)
                     while len(data) < MAX_CHUNK and (waiting := port.in_waiting):

@@ -194,6 +194,10 @@ class RecordingDecoder:
             return []
         return self._device_bytes(arrival_s, tunnel)
 
+    def feed_device(self, arrival_s: float, kind: int, data: bytes) -> list[SensorEvent]:
+        """Decode device bytes read live at ``arrival_s``: ``kind`` is the TUNNEL payload type they are recorded as."""
+        return self._device_bytes(arrival_s, (kind, data))
+
     def _device_bytes(self, arrival_s: float, tunnel: tuple[int, bytes] | None) -> list[SensorEvent]:
         """The companion's device bytes (one TUNNEL payload) through the device codecs."""
         if tunnel is None:

@@ -317,7 +317,7 @@ BROKEN = [
     (
         '[flow]\n"odd key" = 1\n',
         'flow."odd key": unknown key "odd key" in [flow] (valid keys: enabled, bus, '
-        "address, offset, scale, mps_per_slm, axis_body, lever_body_m, bias_mps, scale_factor)",
+        "address, offset, scale, mps_per_slm, axis_body, lever_body_m, bias_mps, scale_factor, rate_hz)",
     ),
 ]
 

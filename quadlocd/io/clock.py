@@ -1,0 +1,47 @@
+"""The estimation time base of a live run: UNIX time in seconds, replaceable as a whole.
+
+Every device session stamps what it reads with :func:`now` (s) and never calls ``time.time()``
+itself, so a composition root can run the whole daemon on another clock: the simulated
+vehicle harness installs a clock that runs ``speedup`` times faster than the wall clock
+(:class:`ScaledClock`), and the daemon, its devices and the fake devices then agree on one
+time base however fast the flight is replayed. Ages and timeouts that protect the link
+(backoff, heartbeat loss) stay on ``time.monotonic()``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+_sources: list[Callable[[], float]] = [time.time]
+"""The installed clock (one element: a module-level cell without a global statement)."""
+
+
+def now() -> float:
+    """The current time on the estimation time base, UNIX s."""
+    return _sources[0]()
+
+
+def install(source: Callable[[], float] | None) -> Callable[[], float]:
+    """Make ``source`` (None: ``time.time``) the clock of :func:`now`; returns the previous one."""
+    previous = _sources[0]
+    _sources[0] = time.time if source is None else source
+    return previous
+
+
+class ScaledClock:
+    """UNIX time that starts at ``start_unix_s`` now and runs ``speedup`` times as fast as the wall clock."""
+
+    def __init__(self, start_unix_s: float, speedup: float) -> None:
+        if not speedup > 0.0:
+            raise ValueError(f"speedup must be > 0, got {speedup}")
+        self.start_unix_s = start_unix_s
+        self.speedup = speedup
+        self._t0 = time.monotonic()
+
+    def __call__(self) -> float:
+        return self.start_unix_s + self.speedup * (time.monotonic() - self._t0)
+
+    def wall_delay(self, sim_s: float) -> float:
+        """Wall-clock seconds that ``sim_s`` seconds on this clock take."""
+        return sim_s / self.speedup
