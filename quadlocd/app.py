@@ -3,16 +3,23 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
 from quadlocd.config import Config
+from quadlocd.core.events import SensorEvent
+from quadlocd.core.outputs import AidStatus, NavSolution
 from quadlocd.core.units import G0
+from quadlocd.estimation.filter import Estimator
 from quadlocd.estimation.params import EstimatorParams, HeadingSource, PositionSource, Strategy
 from quadlocd.estimation.process import ProcessNoise
 from quadlocd.estimation.qc import QcParams
 from quadlocd.estimation.strapdown import InsParams
-from quadlocd.pipeline.decode import DecoderSettings
+from quadlocd.evaluation.outages import OutageSchedule
+from quadlocd.pipeline.decode import DecoderSettings, RecordingDecoder
+from quadlocd.pipeline.merge import ReorderBuffer
+from quadlocd.pipeline.run import Pipeline
 
 
 def estimator_params(cfg: Config, strategy: str | None = None) -> EstimatorParams:
@@ -80,4 +87,23 @@ def decoder_settings(cfg: Config) -> DecoderSettings:
         marvelmind_latency_s=cfg.marvelmind.latency_ms * 1e-3,
         flow_offset=float(cfg.flow.offset),
         flow_scale=cfg.flow.scale,
+    )
+
+
+def pipeline(
+    cfg: Config,
+    strategy: str | None = None,
+    outages: OutageSchedule | None = None,
+    *,
+    on_solution: Callable[[NavSolution, bool], None] | None = None,
+    on_status: Callable[[AidStatus], None] | None = None,
+    on_event: Callable[[SensorEvent], None] | None = None,
+) -> Pipeline:
+    """The shared pipeline for ``cfg`` (``strategy`` overrides the config's), callbacks as in :class:`Pipeline`."""
+    return Pipeline(
+        RecordingDecoder(decoder_settings(cfg)),
+        ReorderBuffer(cfg.estimator.fusion_horizon_ms * 1e-3),
+        Estimator(estimator_params(cfg, strategy)),
+        outages,
+        on_solution=on_solution, on_status=on_status, on_event=on_event,
     )

@@ -13,19 +13,14 @@ import math
 import os
 import sys
 import time
-from collections import Counter
 from dataclasses import dataclass, field
 from typing import TextIO
 
-from quadlocd.app import decoder_settings, estimator_params
+from quadlocd.app import pipeline
 from quadlocd.config import Config, load_config
 from quadlocd.core.errors import InputError
-from quadlocd.core.events import HedgePositionEvent, RangesEvent, SensorEvent
-from quadlocd.core.outputs import AidStatus, NavSolution
-from quadlocd.estimation.filter import Estimator
 from quadlocd.evaluation.outages import OutageSchedule
-from quadlocd.pipeline.decode import RecordingDecoder
-from quadlocd.pipeline.merge import ReorderBuffer
+from quadlocd.pipeline.run import Pipeline
 from quadlocd.pipeline.sinks import EstimateCsvWriter
 from quadlocd.protocols.tlog import TUNNEL_ID, TlogReader, packet_header
 
@@ -51,52 +46,14 @@ class ReplaySummary:
         return json.dumps(self.__dict__, sort_keys=False)
 
 
-class ReplayRun:
-    """One replay: feed records, get rows (see module docstring)."""
+class ReplayRun(Pipeline):
+    """One replay: the shared pipeline writing every solution to the estimate CSV ``out``."""
 
     def __init__(self, cfg: Config, out: TextIO, strategy: str | None = None,
                  outages: OutageSchedule | None = None) -> None:
-        self.decoder = RecordingDecoder(decoder_settings(cfg))
-        self.buffer = ReorderBuffer(cfg.estimator.fusion_horizon_ms * 1e-3)
-        self.estimator = Estimator(estimator_params(cfg, strategy))
         self.writer = EstimateCsvWriter(out, cfg.estimator.output_hz)
-        self.outages = outages
-        self.t0: float | None = None
-        self.withheld = 0
-        self.aid: Counter[str] = Counter()
-
-    def feed(self, arrival_s: float, msg: object) -> None:
-        """One recorded message (pymavlink object) that arrived at ``arrival_s`` (UNIX s)."""
-        self._push(arrival_s, self.decoder.feed(arrival_s, msg))
-
-    def feed_packet(self, arrival_s: float, packet: bytes) -> None:
-        """One recorded packet the reader left undecoded (TUNNEL) that arrived at ``arrival_s``."""
-        self._push(arrival_s, self.decoder.feed_packet(arrival_s, packet))
-
-    def _push(self, arrival_s: float, events: list[SensorEvent]) -> None:
-        for event in events:
-            for due in self.buffer.push(event, arrival_s):
-                self._process(due)
-
-    def finish(self) -> None:
-        """End of the recording: fuse what the reorder buffer still holds."""
-        for due in self.buffer.flush():
-            self._process(due)
-
-    def _in_outage(self, t: float) -> bool:
-        return self.outages is not None and self.t0 is not None and self.outages.contains(t, self.t0)
-
-    def _process(self, event: SensorEvent) -> None:
-        if isinstance(event, RangesEvent | HedgePositionEvent) and self._in_outage(event.t):
-            self.withheld += 1
-            return
-        for out in self.estimator.handle(event):
-            if isinstance(out, NavSolution):
-                if self.t0 is None:
-                    self.t0 = out.t
-                self.writer.write(out, self._in_outage(out.t))
-            elif isinstance(out, AidStatus):
-                self.aid[out.kind] += 1
+        parts = pipeline(cfg, strategy, outages)
+        super().__init__(parts.decoder, parts.buffer, parts.estimator, outages, on_solution=self.writer.write)
 
 
 def run_replay(recording: str, config: str, out: str, strategy: str | None = None,
