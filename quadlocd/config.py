@@ -321,8 +321,8 @@ class OutputConfig(Section):
     """``[output]``: what the daemon sends to the flight controller (protocols.md section 4)."""
 
     vision_rate_hz: Annotated[float, _in_range(1.0, 50.0)] = 30.0
-    """VISION_POSITION_ESTIMATE rate, Hz (ArduPilot drops samples closer than 20 ms; a lower IMU rate
-    lowers it: every message carries a new IMU sample)."""
+    """VISION_POSITION_ESTIMATE rate, Hz. Messages go out on IMU sample times at least 25 ms apart
+    (ArduPilot drops samples closer than 20 ms): at most 40 Hz in effect, 25 Hz with the IMU at 50 Hz."""
     speed_estimate: bool = True
     """Also send VISION_SPEED_ESTIMATE (NED velocity), used by ArduPilot when EK3_SRC1_VELXY = 6."""
     max_position_std_m: Positive = 2.0
