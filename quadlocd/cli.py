@@ -28,6 +28,26 @@ def _cmd_check_config(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from quadlocd.config import load_config
+    from quadlocd.daemon import main as daemon_main
+    from quadlocd.logsetup import setup_logging
+
+    cfg = load_config(args.config)
+    setup_logging(cfg.logging.level, cfg.logging.format)
+    return asyncio.run(daemon_main(cfg))
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from quadlocd.demo import run_demo
+
+    return asyncio.run(run_demo(args.duration, args.speedup, args.out, args.seed, args.scenario))
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from quadlocd.sim.simulate import run_simulate
 
@@ -83,6 +103,18 @@ def build_parser() -> argparse.ArgumentParser:
         "beacons fused for ArduPilot (see README.md).",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("run", help="the daemon: live fusion from the configured devices to the flight controller")
+    p.add_argument("--config", required=True, help="TOML config file (see configs/default.toml)")
+    p.set_defaults(handler=_cmd_run)
+
+    p = sub.add_parser("demo", help="the daemon against the built-in simulated vehicle, with an accuracy summary")
+    p.add_argument("--duration", type=float, default=120.0, metavar="S", help="seconds of flight (120)")
+    p.add_argument("--speedup", type=float, default=4.0, metavar="X", help="simulated seconds per wall second (4)")
+    p.add_argument("--out", metavar="DIR", help="write the recording, truth, estimate and plots into DIR")
+    p.add_argument("--seed", type=int, default=1, help="random seed of the simulated flight (1)")
+    p.add_argument("--scenario", default="demo", help="built-in scenario name or scenario TOML file (demo)")
+    p.set_defaults(handler=_cmd_demo)
 
     p = sub.add_parser("check-config", help="validate a config file; exit 2 if it is invalid")
     p.add_argument("file", help="TOML config file")

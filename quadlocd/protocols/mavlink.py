@@ -364,3 +364,13 @@ def build_command_long_set_message_interval(
         float(msg_id), float(interval_us), 0.0, 0.0, 0.0, 0.0, 0.0,
     )
 
+
+
+def build_command_long_do_set_home(target_system: int, target_component: int, lat_deg: float, lon_deg: float,
+                                   alt_m: float) -> MavMessage:
+    """COMMAND_LONG MAV_CMD_DO_SET_HOME: param1 = 0 (use the given location), param5/6 latitude and
+    longitude in degrees, param7 altitude (MSL) in metres."""
+    return mavlink2.MAVLink_command_long_message(
+        target_system, target_component, mavlink2.MAV_CMD_DO_SET_HOME, 0,
+        0.0, 0.0, 0.0, 0.0, float(lat_deg), float(lon_deg), float(alt_m),
+    )

@@ -114,6 +114,48 @@ def _us(start_unix_s: float, t: float) -> int:
     return round((start_unix_s + t) * 1e6)
 
 
+FC_IMU, FC_BARO, FC_ATTITUDE, FC_HEARTBEAT, FC_SYSTEM_TIME, FC_TIMESYNC = range(6)
+"""Kinds of flight-controller message, in the order they are sent when simultaneous."""
+
+
+class FcClockModel(_FcClock):
+    """The simulated flight controller's boot clock (offset, drift, reboots): public for the fake FC."""
+
+
+def fc_schedule(scenario: Scenario, truth: Truth, data: SensorData) -> list[tuple[float, int, int]]:
+    """The FC's streamed messages as (send time s from start, kind, sample index), sorted; none
+    while it is rebooting. HEARTBEAT and SYSTEM_TIME once a second, the index counting seconds."""
+    clock = _FcClock(scenario)
+    sends: list[tuple[float, int, int]] = []
+    for kind, times in ((FC_IMU, data.imu_t), (FC_BARO, data.baro_t), (FC_ATTITUDE, data.att_t)):
+        alive = clock.running(times)
+        sends.extend((float(times[i]), kind, int(i)) for i in np.flatnonzero(alive))
+    seconds = np.arange(0.0, truth.t[-1], 1.0)
+    for j in np.flatnonzero(clock.running(seconds)).tolist():
+        sends.append((float(seconds[j]) + 0.0005, FC_HEARTBEAT, j))
+        sends.append((float(seconds[j]) + 0.0007, FC_SYSTEM_TIME, j))
+    sends.sort()
+    return sends
+
+
+def fc_message(kind: int, i: int, t_boot_s: float, data: SensorData, sample_boot_s: float,
+               mag_index: int) -> mavlink.MavMessage:
+    """One streamed FC message: ``t_boot_s`` its send time on the FC boot clock, ``sample_boot_s`` the
+    IMU sample's (RAW_IMU's ``time_usec``), ``mag_index`` the latest compass sample."""
+    t_boot_ms = int(t_boot_s * 1e3)
+    if kind == FC_IMU:
+        return mavlink.build_raw_imu(int(sample_boot_s * 1e6), data.imu_omega_b[i], data.imu_f_b[i],
+                                     data.mag_b_ut[max(mag_index, 0)], float(data.imu_temperature_c[i]))
+    if kind == FC_BARO:
+        return mavlink.build_scaled_pressure(t_boot_ms, float(data.baro_pa[i]), float(data.baro_temperature_c[i]))
+    if kind == FC_ATTITUDE:
+        roll, pitch, yaw = (float(v) for v in data.att_euler[i])
+        return mavlink.build_attitude(t_boot_ms, roll, pitch, yaw, data.att_rates_b[i])
+    if kind == FC_HEARTBEAT:
+        return mavlink.build_heartbeat_fc(custom_mode=5, armed=True)
+    return mavlink.build_system_time(0, t_boot_ms)
+
+
 def fc_records(scenario: Scenario, truth: Truth, data: SensorData, rng: np.random.Generator,
                stats: RecordStats) -> tuple[list[tuple[int, bytes]], list[tuple[float, int]]]:
     """Flight-controller messages as (arrival UNIX µs, packet), and the companion's TIMESYNC
@@ -122,16 +164,7 @@ def fc_records(scenario: Scenario, truth: Truth, data: SensorData, rng: np.rando
     clock = _FcClock(scenario)
     fc = _Packer(FC_SYSTEM_ID, FC_COMPONENT_ID, stats)
     companion_requests: list[tuple[float, int]] = []
-    # (send time, order key, builder) for every FC message, then packed in send order.
-    sends: list[tuple[float, int, int]] = []  # (t, kind, index)
-    kinds = {"imu": 0, "baro": 1, "att": 2, "hb": 3, "systime": 4, "timesync": 5}
-    for name, times in (("imu", data.imu_t), ("baro", data.baro_t), ("att", data.att_t)):
-        alive = clock.running(times)
-        sends.extend((float(times[i]), kinds[name], int(i)) for i in np.flatnonzero(alive))
-    seconds = np.arange(0.0, truth.t[-1], 1.0)
-    for j in np.flatnonzero(clock.running(seconds)).tolist():
-        sends.append((float(seconds[j]) + 0.0005, kinds["hb"], j))
-        sends.append((float(seconds[j]) + 0.0007, kinds["systime"], j))
+    sends = fc_schedule(scenario, truth, data)
     # TIMESYNC: the companion asks every period; the FC answers when it receives the request.
     req_t = np.arange(0.5, truth.t[-1], timing.timesync_period_s)
     uplink = timing.fc_latency_ms * 1e-3 + rng.uniform(0.0, timing.fc_jitter_ms * 1e-3, len(req_t))
@@ -139,32 +172,20 @@ def fc_records(scenario: Scenario, truth: Truth, data: SensorData, rng: np.rando
         companion_requests.append((float(t_req), round((timing.start_unix_s + t_req) * 1e9)))
         t_rx = float(t_req + uplink[i])
         if clock.running(np.array([t_rx]))[0]:
-            sends.append((t_rx, kinds["timesync"], i))
+            sends.append((t_rx, FC_TIMESYNC, i))
     sends.sort()
 
     mag_idx = np.searchsorted(data.mag_t, data.imu_t, side="right") - 1
+    imu_boot = clock.boot_time(data.imu_t)
     packets: list[bytes] = []
     send_t = np.array([s[0] for s in sends])
     boot = clock.boot_time(send_t)
     for (_, kind, i), t_boot in zip(sends, boot, strict=True):
-        t_boot_us = int(t_boot * 1e6)
-        t_boot_ms = int(t_boot * 1e3)
-        if kind == 0:
-            sample_boot_us = int(clock.boot_time(np.array([data.imu_t[i]]))[0] * 1e6)
-            m = data.mag_b_ut[max(mag_idx[i], 0)]
-            msg = mavlink.build_raw_imu(sample_boot_us, data.imu_omega_b[i], data.imu_f_b[i], m,
-                                        float(data.imu_temperature_c[i]))
-        elif kind == 1:
-            msg = mavlink.build_scaled_pressure(t_boot_ms, float(data.baro_pa[i]), float(data.baro_temperature_c[i]))
-        elif kind == 2:
-            roll, pitch, yaw = (float(v) for v in data.att_euler[i])
-            msg = mavlink.build_attitude(t_boot_ms, roll, pitch, yaw, data.att_rates_b[i])
-        elif kind == 3:
-            msg = mavlink.build_heartbeat_fc(custom_mode=5, armed=True)
-        elif kind == 4:
-            msg = mavlink.build_system_time(0, t_boot_ms)
+        if kind == FC_TIMESYNC:
+            msg = mavlink.build_timesync(int(t_boot * 1e6) * 1000, companion_requests[i][1])
         else:
-            msg = mavlink.build_timesync(t_boot_us * 1000, companion_requests[i][1])
+            sample_boot = float(imu_boot[i]) if kind == FC_IMU else 0.0
+            msg = fc_message(kind, i, float(t_boot), data, sample_boot, int(mag_idx[i]) if kind == FC_IMU else 0)
         packets.append(fc.pack(msg))
     sizes = np.array([len(p) for p in packets], dtype=float)
     arrive = _fifo_arrivals(send_t, sizes, FC_LINK_BAUD, timing.fc_latency_ms * 1e-3,

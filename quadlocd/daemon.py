@@ -1,0 +1,396 @@
+"""``quadlocd run``: the daemon's composition root.
+
+config -> device sessions (flight controller, Marvelmind, SFM3000) -> the recorder and the
+shared pipeline (:mod:`quadlocd.pipeline.run`, exactly as replay runs it) -> output predictor
+-> VISION_POSITION_ESTIMATE / VISION_SPEED_ESTIMATE to the flight controller, STATUSTEXT and
+log lines for every transition (:mod:`quadlocd.pipeline.health`), a periodic health summary,
+and systemd notifications.
+
+Everything the pipeline sees is recorded first, in the same order: FC messages as received,
+our own packets as sent (the TIMESYNC requests feed the FC clock estimate in replay as live),
+device bytes as TUNNEL messages. A replay of the recording therefore reproduces the live
+estimates (the recording's timestamps are µs with the low 2 bits cleared: numerical noise).
+
+The sessions run in one asyncio TaskGroup; each reconnects on its own, so one device failing
+never stops the others. :meth:`Daemon.run` returns when ``stop`` is set (SIGTERM/SIGINT in
+:func:`main`), after flushing and fsyncing the recording, within a second.
+
+systemd (``Type=notify``): READY=1 once the flight controller's IMU is streaming and the
+filter has initialised (STATUS= tells what it waits for); WATCHDOG=1 every half watchdog
+interval while the pipeline advances: the event loop runs, and whenever IMU data arrive the
+estimator consumes them (a silent flight controller is a degraded mode, not a hang, and does
+not trip the watchdog; a wedged pipeline does); STOPPING=1 at shutdown.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import math
+import signal
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+import structlog
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from quadlocd import app
+from quadlocd.config import Config
+from quadlocd.core.errors import DeviceGoneError, InputError
+from quadlocd.core.events import ImuEvent, SensorEvent, Source
+from quadlocd.core.outputs import AidStatus, NavSolution
+from quadlocd.devices.autopilot import AutopilotLink
+from quadlocd.devices.marvelmind import MarvelmindSession
+from quadlocd.devices.sfm3000 import Sfm3000Session
+from quadlocd.estimation.predictor import OutputPredictor
+from quadlocd.io import clock
+from quadlocd.io.i2c import Bus, open_bus
+from quadlocd.io.sdnotify import Notifier
+from quadlocd.pipeline.health import HealthMonitor, Notice
+from quadlocd.pipeline.recorder import Recorder
+from quadlocd.pipeline.vision import VisionOutput, VisionSettings
+from quadlocd.protocols import mavlink
+from quadlocd.protocols.tlog import (
+    PAYLOAD_MARVELMIND,
+    PAYLOAD_SFM3000,
+    packet_header,
+    tunnel_message_for_sfm3000,
+    tunnel_messages_for_serial,
+)
+
+_log = structlog.get_logger("quadlocd.daemon")
+
+ORIGIN_RETRY_S: Final = 2.0
+"""Resend SET_GPS_GLOBAL_ORIGIN this often (wall s) until the FC confirms it with GPS_GLOBAL_ORIGIN."""
+HOUSEKEEPING_S: Final = 0.1
+"""Period of the health checks, wall s."""
+LATENCY_SAMPLES: Final = 100_000
+"""Latency samples kept (the newest), for the p50/p99 figures."""
+
+
+def load_signing_key(path: str) -> bytes | None:
+    """The 32-byte MAVLink signing key from ``path`` (64 hex digits), None for an empty path."""
+    if not path:
+        return None
+    try:
+        text = Path(path).read_text(encoding="ascii").strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read the MAVLink signing key: {exc}") from None
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != 32:
+        raise InputError(f"{path}: a MAVLink signing key is 64 hexadecimal digits (32 bytes)")
+    return key
+
+
+def requested_rates(cfg: Config) -> dict[int, float]:
+    """Message id -> rate (Hz) to request from the FC (rates set to 0 are left alone)."""
+    m = cfg.mavlink
+    rates = {
+        mavlink2.MAVLINK_MSG_ID_RAW_IMU: m.imu_rate_hz,
+        mavlink2.MAVLINK_MSG_ID_SCALED_PRESSURE: m.pressure_rate_hz,
+        mavlink2.MAVLINK_MSG_ID_ATTITUDE: m.attitude_rate_hz,
+        mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    }
+    return {k: v for k, v in rates.items() if v > 0.0}
+
+
+@dataclass
+class DaemonStats:
+    """What the daemon did: messages sent, latencies (s, arrival of an IMU sample to the message using it)."""
+
+    vision_sent: int = 0
+    send_errors: int = 0
+    origin_sent: int = 0
+    origin_confirmed: int = 0
+    statustexts: int = 0
+    notices: Counter[str] = field(default_factory=Counter)
+    latencies_s: list[float] = field(default_factory=list)
+
+    def latency_percentiles_ms(self) -> tuple[float, float] | None:
+        """(p50, p99) in ms, None before any message."""
+        if not self.latencies_s:
+            return None
+        p50, p99 = np.percentile(np.array(self.latencies_s) * 1e3, [50, 99])
+        return float(p50), float(p99)
+
+
+class Daemon:
+    """The live daemon for one validated config (module docstring).
+
+    ``bus_factory`` opens the SFM3000's I2C bus (default ``/dev/i2c-<[flow] bus>``);
+    ``notifier`` talks to systemd (default from the environment).
+    """
+
+    def __init__(self, cfg: Config, *, bus_factory: Callable[[], Bus] | None = None,
+                 notifier: Notifier | None = None) -> None:
+        self.cfg = cfg
+        self.stats = DaemonStats()
+        self.notifier = notifier if notifier is not None else Notifier()
+        key = load_signing_key(cfg.mavlink.signing_key_file)
+        rec = cfg.recording
+        self.recorder = Recorder(rec.directory, max_file_bytes=rec.max_file_mb * 1_000_000,
+                                 max_total_bytes=rec.max_total_mb * 1_000_000,
+                                 flush_interval_s=rec.flush_interval_s, max_file_s=rec.max_file_s) \
+            if rec.enabled else None
+        self._recorder_mav = mavlink.new_mav(cfg.mavlink.system_id, cfg.mavlink.component_id)
+        self._parser = mavlink.new_mav(0, 0)
+        self.pipeline = app.pipeline(cfg, on_solution=self._on_solution, on_status=self._on_status,
+                                     on_event=self._on_event)
+        self.predictor = OutputPredictor(self.pipeline.estimator.p.ins)
+        out = cfg.output
+        self.vision = VisionOutput(VisionSettings(out.vision_rate_hz, out.speed_estimate, out.max_position_std_m,
+                                                  out.max_solution_age_s))
+        expected: set[str] = {Source.IMU, Source.BARO, Source.MAG}
+        if cfg.marvelmind.enabled:
+            expected.add(Source.MARVELMIND)
+        if cfg.flow.enabled:
+            expected.add(Source.FLOW)
+        self.health = HealthMonitor(expected, out.max_position_std_m)
+        self.link = AutopilotLink(
+            cfg.mavlink.url, cfg.mavlink.baud, cfg.mavlink.system_id, cfg.mavlink.component_id,
+            self._on_fc_message, key, rates_hz=requested_rates(cfg), on_sent=self._on_sent,
+            on_fc_reboot=self._on_fc_reboot,
+        )
+        self.marvelmind = MarvelmindSession(cfg.marvelmind.port, cfg.marvelmind.baud, self._on_marvelmind_bytes,
+                                            _ignore, cfg.marvelmind.latency_ms * 1e-3) \
+            if cfg.marvelmind.enabled else None
+        fl = cfg.flow
+        self.flow = Sfm3000Session(bus_factory or functools.partial(open_bus, fl.bus), fl.address, fl.rate_hz, 1,
+                                   fl.offset, fl.scale, self._on_flow_read, _ignore) if fl.enabled else None
+        self.ready = False
+        self._arrival_monotonic = 0.0
+        self._imu_in = 0
+        self._imu_fused = 0
+        self._origin_confirmed = False
+        self._next_origin = 0.0
+        self._home_sent = False
+
+    # -- inputs (all on the event loop) -----------------------------------------------------
+
+    def _record(self, t: float, packet: bytes) -> None:
+        if self.recorder is not None:
+            self.recorder.write(t, packet)
+
+    def _on_fc_message(self, t: float, msg: mavlink.MavMessage, raw: bytes) -> None:
+        self._arrival_monotonic = time.monotonic()
+        self._record(t, raw)
+        if msg.get_type() == "GPS_GLOBAL_ORIGIN" and not self._origin_confirmed:
+            self._origin_confirmed = True
+            self.stats.origin_confirmed += 1
+            _log.info("flight controller origin set", lat=msg.latitude * 1e-7, lon=msg.longitude * 1e-7,
+                      alt_m=msg.altitude * 1e-3)
+        self.pipeline.feed(t, msg)
+
+    def _on_sent(self, t: float, packet: bytes) -> None:
+        self._record(t, packet)
+        if packet_header(packet)[0] == mavlink2.MAVLINK_MSG_ID_TIMESYNC:  # our requests time the FC clock
+            msg = self._parser.decode(bytearray(packet))
+            self.pipeline.feed(t, msg)
+
+    def _record_tunnel(self, t: float, messages: list[mavlink.MavMessage]) -> None:
+        if self.recorder is None:
+            return
+        mav = self._recorder_mav
+        for m in messages:
+            self.recorder.write(t, bytes(m.pack(mav)))
+            mav.seq = (mav.seq + 1) % 256
+
+    def _on_marvelmind_bytes(self, t: float, data: bytes) -> None:
+        self._arrival_monotonic = time.monotonic()
+        self._record_tunnel(t, tunnel_messages_for_serial(data))
+        self.pipeline.feed_device(t, PAYLOAD_MARVELMIND, data)
+
+    def _on_flow_read(self, t: float, raw3: bytes) -> None:
+        self._arrival_monotonic = time.monotonic()
+        self._record_tunnel(t, [tunnel_message_for_sfm3000(raw3)])
+        self.pipeline.feed_device(t, PAYLOAD_SFM3000, raw3)
+
+    def _on_fc_reboot(self, reason: str) -> None:
+        self._origin_confirmed = False
+        self._home_sent = False
+        self._next_origin = 0.0
+        self._notify(Notice(4, "QL: FC rebooted, resending origin", "flight controller reboot", {"reason": reason}))
+
+    # -- pipeline outputs -------------------------------------------------------------------
+
+    def _on_event(self, ev: SensorEvent) -> None:
+        self.health.event(ev)
+        if not isinstance(ev, ImuEvent):
+            return
+        self._imu_in += 1
+        pred = self.predictor.imu(ev)
+        if pred is None:
+            return
+        messages = self.vision.prediction(pred)
+        for notice in self.health.output(self.vision.withheld_reason):
+            self._notify(notice)
+        if not messages:
+            return
+        try:
+            for m in messages:
+                self.link.send(m)
+        except DeviceGoneError:
+            self.stats.send_errors += 1
+            return
+        self.stats.vision_sent += 1
+        lat = self.stats.latencies_s
+        lat.append(time.monotonic() - self._arrival_monotonic)
+        if len(lat) > LATENCY_SAMPLES:
+            del lat[: LATENCY_SAMPLES // 2]
+
+    def _on_solution(self, sol: NavSolution, in_outage: bool) -> None:
+        del in_outage
+        self._imu_fused += 1
+        est = self.pipeline.estimator
+        self.predictor.correct(sol, est.state.b_g, est.state.b_a)
+        self.vision.update(sol)
+        for notice in self.health.solution_out(sol):
+            self._notify(notice)
+
+    def _on_status(self, aid: AidStatus) -> None:
+        for notice in self.health.status(aid):
+            self._notify(notice)
+
+    def _notify(self, notice: Notice) -> None:
+        """Log a transition once and tell the ground station."""
+        self.stats.notices[notice.event] += 1
+        level = "warning" if notice.severity <= 4 else "info"
+        getattr(_log, level)(notice.event, **notice.fields)
+        if not self.cfg.output.statustext:
+            return
+        try:
+            for m in mavlink.build_statustext(notice.severity, notice.text):
+                self.link.send(m)
+            self.stats.statustexts += 1
+        except DeviceGoneError:
+            pass
+
+    # -- housekeeping -----------------------------------------------------------------------
+
+    def _origin(self) -> None:
+        """Send the origin until the FC confirms it, then home once."""
+        if not self.cfg.output.send_origin or not self.link.fc_alive:
+            return
+        o = self.cfg.origin
+        now = time.monotonic()
+        try:
+            if not self._origin_confirmed and now >= self._next_origin:
+                self._next_origin = now + ORIGIN_RETRY_S
+                self.link.send(mavlink.build_set_gps_global_origin(self.cfg.mavlink.system_id, o.lat_deg, o.lon_deg,
+                                                                   o.alt_m, round(clock.now() * 1e6)))
+                self.stats.origin_sent += 1
+            elif self._origin_confirmed and not self._home_sent:
+                self._home_sent = True
+                self.link.send(mavlink.build_command_long_do_set_home(self.cfg.mavlink.system_id, 1, o.lat_deg,
+                                                                      o.lon_deg, o.alt_m))
+        except DeviceGoneError:
+            pass
+
+    def summary(self) -> dict[str, object]:
+        """The health summary: rates, counts, clock, mode, output, devices, recorder."""
+        h = self.health
+        sol = h.solution
+        lat = self.stats.latency_percentiles_ms()
+        devices = {"mavlink": self.link.health}
+        if self.marvelmind is not None:
+            devices["marvelmind"] = self.marvelmind.health
+        if self.flow is not None:
+            devices["sfm3000"] = self.flow.health
+        return {
+            "mode": None if sol is None else str(sol.mode),
+            "std_h_m": None if sol is None else round(math.sqrt(float(sol.P[0, 0] + sol.P[1, 1])), 3),
+            "sending": h.sending, "withheld": self.vision.withheld_reason, "vision_sent": self.stats.vision_sent,
+            "events": dict(h.events), "fused": dict(h.fused), "rejected": dict(h.rejected),
+            "lost": sorted(h.lost),
+            "clock_offset_s": None if self.link.offset_s is None else round(self.link.offset_s, 6),
+            "clock_rtt_ms": None if self.link.clock_quality.rtt_s is None
+            else round(self.link.clock_quality.rtt_s * 1e3, 2),
+            "latency_ms_p50_p99": None if lat is None else [round(lat[0], 2), round(lat[1], 2)],
+            "devices": {k: d.state.value for k, d in devices.items()},
+            "recorded": None if self.recorder is None else self.recorder.stats.records,
+            "resets": self.pipeline.estimator.reset_counter,
+        }
+
+    async def _housekeeping(self) -> None:
+        next_summary = time.monotonic() + self.cfg.output.health_interval_s
+        watchdog = self.notifier.watchdog_s
+        next_watchdog = time.monotonic()
+        imu_seen = self._imu_in
+        fused_seen = self._imu_fused
+        self.notifier.notify(STATUS="waiting for the flight controller's IMU")
+        while True:
+            await asyncio.sleep(HOUSEKEEPING_S)
+            now = time.monotonic()
+            for notice in self.health.tick(clock.now()):
+                self._notify(notice)
+            self._origin()
+            if not self.ready and self.pipeline.estimator.initialised:
+                self.ready = True
+                self.notifier.notify(READY=1, STATUS="filter initialised")
+                _log.info("ready", mode=str(self.pipeline.estimator.mode))
+            if watchdog is not None and now >= next_watchdog:
+                stuck = self._imu_in > imu_seen and self._imu_fused == fused_seen and self.ready
+                if not stuck:
+                    self.notifier.notify(WATCHDOG=1)
+                imu_seen, fused_seen = self._imu_in, self._imu_fused
+                next_watchdog = now + watchdog / 2.0
+            if now >= next_summary:
+                next_summary = now + self.cfg.output.health_interval_s
+                _log.info("health", **self.summary())
+
+    # -- lifetime ---------------------------------------------------------------------------
+
+    async def run(self, stop: asyncio.Event) -> None:
+        """Run until ``stop`` is set; then close everything, the recording last (flushed, fsynced)."""
+        if self.recorder is not None:
+            self.recorder.open()
+        _log.info("starting", mavlink=self.cfg.mavlink.url,
+                  marvelmind=self.cfg.marvelmind.port if self.marvelmind else None,
+                  sfm3000=f"i2c-{self.cfg.flow.bus}@0x{self.cfg.flow.address:02x}" if self.flow else None,
+                  recording=str(self.recorder.current_path) if self.recorder else None)
+        try:
+            async with asyncio.TaskGroup() as group:
+                tasks = [group.create_task(self.link.run(), name="mavlink"),
+                         group.create_task(self._housekeeping(), name="housekeeping")]
+                if self.marvelmind is not None:
+                    tasks.append(group.create_task(self.marvelmind.run(), name="marvelmind"))
+                if self.flow is not None:
+                    tasks.append(group.create_task(self.flow.run(), name="sfm3000"))
+                await stop.wait()
+                self.notifier.notify(STOPPING=1, STATUS="stopping")
+                for task in tasks:
+                    task.cancel()
+        finally:
+            if self.recorder is not None:
+                await asyncio.to_thread(self.recorder.close)
+            _log.info("stopped", **self.summary())
+            self.notifier.close()
+
+
+def _ignore(_: object) -> None:
+    """The sessions' decoded events are not used: the pipeline decodes the same bytes (recorded order)."""
+
+
+async def main(cfg: Config) -> int:
+    """The daemon until SIGTERM/SIGINT; the exit code."""
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    daemon = Daemon(cfg)
+    try:
+        await daemon.run(stop)
+    finally:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(Exception):
+                loop.remove_signal_handler(sig)
+    return 0

@@ -1,0 +1,199 @@
+"""A fake ArduPilot flight controller on UDP 127.0.0.1, streaming a simulated flight live.
+
+It sends what the simulated FC of :mod:`quadlocd.sim.recording` sends (RAW_IMU with the
+compass, SCALED_PRESSURE, ATTITUDE, HEARTBEAT, SYSTEM_TIME), each at its simulated send time
+on the harness clock (:class:`~quadlocd.io.clock.ScaledClock`: real time or sped up), stamped
+on its own boot clock (offset, drift, the scenario's reboots, during which it is silent), to
+the daemon's ``udpin`` port. Like ArduPilot it answers TIMESYNC requests with its boot clock,
+acknowledges COMMAND_LONG (SET_MESSAGE_INTERVAL, DO_SET_HOME), takes SET_GPS_GLOBAL_ORIGIN
+once per boot and confirms it with GPS_GLOBAL_ORIGIN, forgets both on a reboot, and with a
+signing key signs what it sends and drops every unsigned or wrongly signed packet.
+
+What the daemon sends is kept for checks (:attr:`FakeFlightController.vision`,
+``speed``, ``statustext``, ``commands``, ``origins``) with the harness time of arrival; the
+EKF's rule is applied too: a vision message less than 20 ms after the previous one is counted
+in ``too_close`` (ArduPilot would drop it). ``link_loss`` windows (s from the flight start)
+silence the link both ways.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from quadlocd.io.clock import ScaledClock
+from quadlocd.protocols import mavlink
+from quadlocd.sim.recording import FC_COMPONENT_ID, FC_IMU, FC_SYSTEM_ID, FcClockModel, fc_message, fc_schedule
+from quadlocd.sim.simulate import Flight
+
+MIN_VISION_INTERVAL_S = 0.020
+"""ArduPilot's EKF drops external-navigation samples closer than this, s."""
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """A message from the daemon and the harness time it arrived (UNIX s on the harness clock)."""
+
+    t: float
+    msg: Any
+
+
+@dataclass
+class FcLog:
+    """Everything the fake FC received from the daemon, and its own counters."""
+
+    vision: list[Received] = field(default_factory=list)
+    speed: list[Received] = field(default_factory=list)
+    statustext: list[Received] = field(default_factory=list)
+    commands: list[Received] = field(default_factory=list)
+    origins: list[Received] = field(default_factory=list)
+    heartbeats: int = 0
+    timesync_answered: int = 0
+    too_close: int = 0
+    refused_unsigned: int = 0
+    sent: Counter[str] = field(default_factory=Counter)
+    reboots: int = 0
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, owner: FakeFlightController) -> None:
+        self.owner = owner
+
+    def datagram_received(self, data: bytes, addr: tuple[str | Any, int]) -> None:
+        self.owner.received(data)
+
+
+class FakeFlightController:
+    """See the module docstring. ``t_end_s``: stop streaming at this flight time (s)."""
+
+    def __init__(self, flight: Flight, clock: ScaledClock, daemon_port: int, *, t_end_s: float | None = None,
+                 signing_key: bytes | None = None, link_loss: list[tuple[float, float]] | None = None) -> None:
+        self.flight = flight
+        self.clock = clock
+        self.daemon_port = daemon_port
+        self.t_end_s = float(flight.truth.t[-1]) if t_end_s is None else t_end_s
+        self.link_loss = link_loss or []
+        self.log = FcLog()
+        self.origin: tuple[int, int, int] | None = None
+        self.message_intervals: dict[int, float] = {}
+        self._start_unix = flight.scenario.timing.start_unix_s
+        self._boot = FcClockModel(flight.scenario)
+        self._reboots = sorted(r.at_s for r in flight.scenario.faults.fc_reboots)
+        self._mav = mavlink.new_mav(FC_SYSTEM_ID, FC_COMPONENT_ID)
+        self._rx = mavlink.new_mav(0, 0)
+        if signing_key is not None:
+            for m in (self._mav, self._rx):
+                m.signing.secret_key = signing_key
+                m.signing.link_id = 0
+                m.signing.timestamp = int((self._start_unix - 1420070400) * 1e5)
+            self._mav.signing.sign_outgoing = True
+        self._transport: asyncio.DatagramTransport | None = None
+        self._last_vision_t: float | None = None
+
+    def flight_time(self) -> float:
+        """Seconds since the flight's start on the harness clock."""
+        return self.clock() - self._start_unix
+
+    def _silent(self, t: float) -> bool:
+        return any(a <= t < b for a, b in self.link_loss)
+
+    def boot_s(self, t: float) -> float:
+        """The FC boot clock (s) at flight time ``t``."""
+        return float(self._boot.boot_time(np.array([t]))[0])
+
+    async def run(self) -> None:
+        """Stream the flight until ``t_end_s`` (or cancelled)."""
+        loop = asyncio.get_running_loop()
+        transport, _ = await loop.create_datagram_endpoint(
+            lambda: _Protocol(self), local_addr=("127.0.0.1", 0), remote_addr=("127.0.0.1", self.daemon_port))
+        self._transport = transport
+        data = self.flight.sensors
+        sends = [s for s in fc_schedule(self.flight.scenario, self.flight.truth, data) if s[0] < self.t_end_s]
+        send_t = np.array([s[0] for s in sends])
+        boot = self._boot.boot_time(send_t)
+        imu_boot = self._boot.boot_time(data.imu_t)
+        mag_idx = np.searchsorted(data.mag_t, data.imu_t, side="right") - 1
+        next_reboot = 0
+        k = 0
+        try:
+            while k < len(sends):
+                now = self.flight_time()
+                while next_reboot < len(self._reboots) and now >= self._reboots[next_reboot]:
+                    next_reboot += 1
+                    self.origin = None
+                    self.message_intervals.clear()
+                    self.log.reboots += 1
+                while k < len(sends) and sends[k][0] <= now:
+                    t, kind, i = sends[k]
+                    if not self._silent(t):
+                        msg = fc_message(kind, i, float(boot[k]), data, float(imu_boot[i]) if kind == FC_IMU else 0.0,
+                                         int(mag_idx[i]) if kind == FC_IMU else 0)
+                        self._send(msg)
+                    k += 1
+                if k < len(sends):
+                    await asyncio.sleep(max(0.0, self.clock.wall_delay(sends[k][0] - self.flight_time())))
+        finally:
+            transport.close()
+            self._transport = None
+
+    def _send(self, msg: Any) -> None:
+        transport = self._transport
+        if transport is None:
+            return
+        self.log.sent[msg.get_type()] += 1
+        packet = msg.pack(self._mav)
+        self._mav.seq = (self._mav.seq + 1) % 256
+        with contextlib.suppress(OSError):  # the daemon's port may be closed (restart): UDP drops it
+            transport.sendto(packet)
+
+    # -- what the daemon sends ------------------------------------------------------------------
+
+    def received(self, data: bytes) -> None:
+        t = self.clock()
+        if self._silent(t - self._start_unix):
+            return
+        try:
+            msgs = self._rx.parse_buffer(data) or []
+        except mavlink2.MAVError:
+            return
+        for msg in msgs:
+            if msg.get_type() == "BAD_DATA":
+                self.log.refused_unsigned += 1
+                continue
+            self._handle(t, msg)
+
+    def _handle(self, t: float, msg: Any) -> None:
+        name = msg.get_type()
+        log = self.log
+        if name == "HEARTBEAT":
+            log.heartbeats += 1
+        elif name == "TIMESYNC" and msg.tc1 == 0:
+            log.timesync_answered += 1
+            self._send(mavlink.build_timesync(round(self.boot_s(t - self._start_unix) * 1e9), msg.ts1))
+        elif name == "COMMAND_LONG":
+            log.commands.append(Received(t, msg))
+            if msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+                self.message_intervals[int(msg.param1)] = float(msg.param2)
+            self._send(mavlink2.MAVLink_command_ack_message(msg.command, mavlink2.MAV_RESULT_ACCEPTED, 0, 0,
+                                                            msg.get_srcSystem(), msg.get_srcComponent()))
+        elif name == "SET_GPS_GLOBAL_ORIGIN":
+            log.origins.append(Received(t, msg))
+            if self.origin is None:  # ArduPilot takes it only while no origin is set
+                self.origin = (msg.latitude, msg.longitude, msg.altitude)
+                self._send(mavlink2.MAVLink_gps_global_origin_message(msg.latitude, msg.longitude, msg.altitude,
+                                                                      round(t * 1e6)))
+        elif name == "VISION_POSITION_ESTIMATE":
+            if self._last_vision_t is not None and msg.usec * 1e-6 - self._last_vision_t < MIN_VISION_INTERVAL_S:
+                log.too_close += 1
+            self._last_vision_t = msg.usec * 1e-6
+            log.vision.append(Received(t, msg))
+        elif name == "VISION_SPEED_ESTIMATE":
+            log.speed.append(Received(t, msg))
+        elif name == "STATUSTEXT":
+            log.statustext.append(Received(t, msg))
