@@ -8,8 +8,8 @@ and systemd notifications.
 
 Everything the pipeline sees is recorded first, in the same order: FC messages as received,
 our own packets as sent (the TIMESYNC requests feed the FC clock estimate in replay as live),
-device bytes as TUNNEL messages. A replay of the recording therefore reproduces the live
-estimates (the recording's timestamps are µs with the low 2 bits cleared: numerical noise).
+device bytes as TUNNEL messages, all with the timestamps the recording stores (µs, low 2 bits
+cleared, non-decreasing). A replay of the recording therefore reproduces the live estimates.
 
 The sessions run in one asyncio TaskGroup; each reconnects on its own, so one device failing
 never stops the others. :meth:`Daemon.run` returns when ``stop`` is set (SIGTERM/SIGINT in
@@ -127,12 +127,14 @@ class Daemon:
     """The live daemon for one validated config (module docstring).
 
     ``bus_factory`` opens the SFM3000's I2C bus (default ``/dev/i2c-<[flow] bus>``);
-    ``notifier`` talks to systemd (default from the environment).
+    ``notifier`` talks to systemd (default from the environment); ``observer`` sees every filter
+    solution (tests, benchmarks).
     """
 
     def __init__(self, cfg: Config, *, bus_factory: Callable[[], Bus] | None = None,
-                 notifier: Notifier | None = None) -> None:
+                 notifier: Notifier | None = None, observer: Callable[[NavSolution], None] | None = None) -> None:
         self.cfg = cfg
+        self._observer = observer
         self.stats = DaemonStats()
         self.notifier = notifier if notifier is not None else Notifier()
         key = load_signing_key(cfg.mavlink.signing_key_file)
@@ -167,6 +169,7 @@ class Daemon:
         self.flow = Sfm3000Session(bus_factory or functools.partial(open_bus, fl.bus), fl.address, fl.rate_hz, 1,
                                    fl.offset, fl.scale, self._on_flow_read, _ignore) if fl.enabled else None
         self.ready = False
+        self._last_usec = 0
         self._arrival_monotonic = 0.0
         self._imu_in = 0
         self._imu_fused = 0
@@ -176,12 +179,23 @@ class Daemon:
 
     # -- inputs (all on the event loop) -----------------------------------------------------
 
+    def _stamp(self, t: float) -> float:
+        """``t`` (UNIX s) as the recording stores it: whole µs, low 2 bits cleared, never decreasing.
+
+        The pipeline gets the same times as the recording, so its replay reproduces the live run
+        exactly (arrival stamps of a batch can precede a send stamped during its processing).
+        """
+        usec = max(round(t * 1e6) & ~3, self._last_usec)
+        self._last_usec = usec
+        return usec * 1e-6
+
     def _record(self, t: float, packet: bytes) -> None:
         if self.recorder is not None:
             self.recorder.write(t, packet)
 
     def _on_fc_message(self, t: float, msg: mavlink.MavMessage, raw: bytes) -> None:
         self._arrival_monotonic = time.monotonic()
+        t = self._stamp(t)
         self._record(t, raw)
         if msg.get_type() == "GPS_GLOBAL_ORIGIN" and not self._origin_confirmed:
             self._origin_confirmed = True
@@ -191,6 +205,7 @@ class Daemon:
         self.pipeline.feed(t, msg)
 
     def _on_sent(self, t: float, packet: bytes) -> None:
+        t = self._stamp(t)
         self._record(t, packet)
         if packet_header(packet)[0] == mavlink2.MAVLINK_MSG_ID_TIMESYNC:  # our requests time the FC clock
             msg = self._parser.decode(bytearray(packet))
@@ -206,11 +221,13 @@ class Daemon:
 
     def _on_marvelmind_bytes(self, t: float, data: bytes) -> None:
         self._arrival_monotonic = time.monotonic()
+        t = self._stamp(t)
         self._record_tunnel(t, tunnel_messages_for_serial(data))
         self.pipeline.feed_device(t, PAYLOAD_MARVELMIND, data)
 
     def _on_flow_read(self, t: float, raw3: bytes) -> None:
         self._arrival_monotonic = time.monotonic()
+        t = self._stamp(t)
         self._record_tunnel(t, [tunnel_message_for_sfm3000(raw3)])
         self.pipeline.feed_device(t, PAYLOAD_SFM3000, raw3)
 
@@ -253,6 +270,8 @@ class Daemon:
         est = self.pipeline.estimator
         self.predictor.correct(sol, est.state.b_g, est.state.b_a)
         self.vision.update(sol)
+        if self._observer is not None:
+            self._observer(sol)
         for notice in self.health.solution_out(sol):
             self._notify(notice)
 

@@ -63,12 +63,13 @@ def free_udp_port() -> int:
 
 
 class Harness:
-    """The simulated vehicle around a daemon (module docstring)."""
+    """The simulated vehicle around a daemon (module docstring); ``flight``: an already simulated flight
+    of ``scenario`` and ``seed`` (saves simulating it again)."""
 
     def __init__(self, scenario: Scenario | str, seed: int, workdir: Path, *, speedup: float = 4.0,
                  duration_s: float | None = None, faults: HarnessFaults | None = None,
                  signing_key: bytes | None = None, flow: bool = True, port: int | None = None,
-                 flow_calibration: tuple[float, float] | None = None) -> None:
+                 flow_calibration: tuple[float, float] | None = None, flight: Flight | None = None) -> None:
         self.scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
         self.seed = seed
         self.workdir = workdir
@@ -78,7 +79,7 @@ class Harness:
         self.flow = flow
         self.flow_calibration = flow_calibration
         self.port = free_udp_port() if port is None else port
-        self.flight: Flight = simulate_flight(self.scenario, seed)
+        self.flight: Flight = simulate_flight(self.scenario, seed) if flight is None else flight
         end = float(self.flight.truth.t[-1])
         self.duration_s = end if duration_s is None else min(duration_s, end)
         self.hedgehog_path = workdir / "hedgehog"
