@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
@@ -29,9 +30,22 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from quadlocd.io.clock import ScaledClock
 from quadlocd.protocols import mavlink
-from quadlocd.sim.recording import FC_COMPONENT_ID, FC_IMU, FC_SYSTEM_ID, FcClockModel, fc_message, fc_schedule
+from quadlocd.sim.recording import (
+    FC_ATTITUDE,
+    FC_BARO,
+    FC_COMPONENT_ID,
+    FC_HEARTBEAT,
+    FC_IMU,
+    FC_SYSTEM_ID,
+    FC_SYSTEM_TIME,
+    FcClockModel,
+    fc_message,
+    fc_schedule,
+)
 from quadlocd.sim.simulate import Flight
 
+_KIND_NAMES = {FC_IMU: "RAW_IMU", FC_BARO: "SCALED_PRESSURE", FC_ATTITUDE: "ATTITUDE", FC_HEARTBEAT: "HEARTBEAT",
+               FC_SYSTEM_TIME: "SYSTEM_TIME"}
 MIN_VISION_INTERVAL_S = 0.020
 """ArduPilot's EKF drops external-navigation samples closer than this, s."""
 
@@ -85,14 +99,17 @@ class FakeFlightController:
         self._start_unix = flight.scenario.timing.start_unix_s
         self._boot = FcClockModel(flight.scenario)
         self._reboots = sorted(r.at_s for r in flight.scenario.faults.fc_reboots)
+        # The stream is packed ahead, replies when they are due: two packers, so that with signing each
+        # has its own link id and increasing timestamps (a receiver checks them per link).
         self._mav = mavlink.new_mav(FC_SYSTEM_ID, FC_COMPONENT_ID)
+        self._reply_mav = mavlink.new_mav(FC_SYSTEM_ID, FC_COMPONENT_ID)
         self._rx = mavlink.new_mav(0, 0)
         if signing_key is not None:
-            for m in (self._mav, self._rx):
+            for link_id, m in enumerate((self._mav, self._reply_mav, self._rx)):
                 m.signing.secret_key = signing_key
-                m.signing.link_id = 0
-                m.signing.timestamp = int((self._start_unix - 1420070400) * 1e5)
-            self._mav.signing.sign_outgoing = True
+                m.signing.link_id = link_id
+                m.signing.timestamp = int((time.time() - 1420070400) * 1e5)  # 10 µs units since 2015 (wall clock)
+                m.signing.sign_outgoing = m is not self._rx
         self._transport: asyncio.DatagramTransport | None = None
         self._last_vision_t: float | None = None
 
@@ -101,7 +118,9 @@ class FakeFlightController:
         return self.clock() - self._start_unix
 
     def _silent(self, t: float) -> bool:
-        return any(a <= t < b for a, b in self.link_loss)
+        """Link lost, or rebooting: nothing sent, nothing heard, at flight time ``t``."""
+        return any(a <= t < b for a, b in self.link_loss) or any(
+            r.at_s <= t < r.at_s + r.gap_s for r in self.flight.scenario.faults.fc_reboots)
 
     def boot_s(self, t: float) -> float:
         """The FC boot clock (s) at flight time ``t``."""
@@ -119,6 +138,11 @@ class FakeFlightController:
         boot = self._boot.boot_time(send_t)
         imu_boot = self._boot.boot_time(data.imu_t)
         mag_idx = np.searchsorted(data.mag_t, data.imu_t, side="right") - 1
+        # Packed ahead, in send order (sequence numbers as sent), so streaming costs one sendto each.
+        packets = [self._pack(fc_message(kind, i, float(boot[k]), data, float(imu_boot[i]) if kind == FC_IMU else 0.0,
+                                         int(mag_idx[i]) if kind == FC_IMU else 0))
+                   for k, (_, kind, i) in enumerate(sends)]
+        names = [_KIND_NAMES[kind] for _, kind, _ in sends]
         next_reboot = 0
         k = 0
         try:
@@ -130,11 +154,9 @@ class FakeFlightController:
                     self.message_intervals.clear()
                     self.log.reboots += 1
                 while k < len(sends) and sends[k][0] <= now:
-                    t, kind, i = sends[k]
-                    if not self._silent(t):
-                        msg = fc_message(kind, i, float(boot[k]), data, float(imu_boot[i]) if kind == FC_IMU else 0.0,
-                                         int(mag_idx[i]) if kind == FC_IMU else 0)
-                        self._send(msg)
+                    if not self._silent(sends[k][0]):
+                        self.log.sent[names[k]] += 1
+                        self._sendto(packets[k])
                     k += 1
                 if k < len(sends):
                     await asyncio.sleep(max(0.0, self.clock.wall_delay(sends[k][0] - self.flight_time())))
@@ -142,15 +164,22 @@ class FakeFlightController:
             transport.close()
             self._transport = None
 
-    def _send(self, msg: Any) -> None:
+    def _pack(self, msg: Any, mav: Any = None) -> bytes:
+        mav = self._mav if mav is None else mav
+        packet: bytes = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256
+        return packet
+
+    def _sendto(self, packet: bytes) -> None:
         transport = self._transport
-        if transport is None:
-            return
+        if transport is not None:
+            with contextlib.suppress(OSError):  # the daemon's port may be closed (restart): UDP drops it
+                transport.sendto(packet)
+
+    def _send(self, msg: Any) -> None:
+        """A reply, packed now by the reply packer."""
         self.log.sent[msg.get_type()] += 1
-        packet = msg.pack(self._mav)
-        self._mav.seq = (self._mav.seq + 1) % 256
-        with contextlib.suppress(OSError):  # the daemon's port may be closed (restart): UDP drops it
-            transport.sendto(packet)
+        self._sendto(self._pack(msg, self._reply_mav))
 
     # -- what the daemon sends ------------------------------------------------------------------
 

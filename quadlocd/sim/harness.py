@@ -84,6 +84,7 @@ class Harness:
         self.duration_s = end if duration_s is None else min(duration_s, end)
         self.hedgehog_path = workdir / "hedgehog"
         self.fc_log: FcLog | None = None
+        self.fc: FakeFlightController | None = None
         self.clock: ScaledClock | None = None
         self.hedgehog: FakeHedgehog | None = None
         self.bus: FakeSfm3000Bus | None = None
@@ -119,7 +120,7 @@ class Harness:
         reads = marvelmind_stream(self.scenario, flight.sensors, rng, RecordStats())
         fc = FakeFlightController(flight, self.clock, self.port, t_end_s=self.duration_s,
                                   signing_key=self.signing_key, link_loss=self.faults.fc_link_loss)
-        self.fc_log = fc.log
+        self.fc, self.fc_log = fc, fc.log
         self.hedgehog = FakeHedgehog(reads, self.clock, self.start_unix_s, self.hedgehog_path,
                                      unplugged=self.faults.marvelmind_unplugged, t_end_s=self.duration_s)
         self.bus = FakeSfm3000Bus(flight.sensors.flow_t, flight.sensors.flow_raw, self.clock, self.start_unix_s,
