@@ -21,8 +21,10 @@ link lost.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import socket
+import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -64,12 +66,15 @@ def free_udp_port() -> int:
 
 class Harness:
     """The simulated vehicle around a daemon (module docstring); ``flight``: an already simulated flight
-    of ``scenario`` and ``seed`` (saves simulating it again)."""
+    of ``scenario`` and ``seed`` (saves simulating it again); ``wall_clock``: the flight starts at the
+    computer's UNIX time when :meth:`run` starts (for a daemon in another process, on ``time.time()``;
+    use ``speedup`` 1)."""
 
     def __init__(self, scenario: Scenario | str, seed: int, workdir: Path, *, speedup: float = 4.0,
                  duration_s: float | None = None, faults: HarnessFaults | None = None,
                  signing_key: bytes | None = None, flow: bool = True, port: int | None = None,
-                 flow_calibration: tuple[float, float] | None = None, flight: Flight | None = None) -> None:
+                 flow_calibration: tuple[float, float] | None = None, flight: Flight | None = None,
+                 wall_clock: bool = False) -> None:
         self.scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
         self.seed = seed
         self.workdir = workdir
@@ -78,6 +83,7 @@ class Harness:
         self.signing_key = signing_key
         self.flow = flow
         self.flow_calibration = flow_calibration
+        self.wall_clock = wall_clock
         self.port = free_udp_port() if port is None else port
         self.flight: Flight = simulate_flight(self.scenario, seed) if flight is None else flight
         end = float(self.flight.truth.t[-1])
@@ -113,6 +119,10 @@ class Harness:
         """Run the fakes over the flight, and ``daemon`` in-process with ``cfg`` (default :meth:`config`)."""
         self.workdir.mkdir(parents=True, exist_ok=True)
         cfg = cfg or self.config()
+        if self.wall_clock:
+            timing = self.scenario.timing.model_copy(update={"start_unix_s": time.time()})
+            self.scenario = self.scenario.model_copy(update={"timing": timing})
+            self.flight = dataclasses.replace(self.flight, scenario=self.scenario)
         self.clock = ScaledClock(self.start_unix_s, self.speedup)
         previous = clock.install(self.clock)
         flight = self.flight

@@ -27,7 +27,7 @@ OUTAGE = (70.0, 80.0)  # the demo scenario's
 def flown(tmp_path_factory: pytest.TempPathFactory, demo_scenario: Scenario, demo_flight: Flight,
           calibration: tuple[float, float]) -> tuple[Harness, Daemon, list[NavSolution], VisionReport]:
     assert list(demo_scenario.faults.ultrasonic_outages) == [OUTAGE]
-    h = Harness(demo_scenario, 2, tmp_path_factory.mktemp("e2e"), speedup=6.0, duration_s=DURATION_S,
+    h = Harness(demo_scenario, 2, tmp_path_factory.mktemp("e2e"), speedup=4.0, duration_s=DURATION_S,
                 flow_calibration=calibration, flight=demo_flight)
     daemon, solutions = run_with_daemon(h)
     return h, daemon, solutions, vision_report(h, 30.0)

@@ -57,7 +57,7 @@ def test_fc_reboot_origin_and_rates_are_sent_again(faulty) -> None:
 
 
 def test_garbage_on_the_serial_line_is_counted_and_skipped(faulty) -> None:
-    h, daemon, report = faulty
+    _h, daemon, report = faulty
     assert daemon.pipeline.decoder.decode_errors()["marvelmind"] > 0
     assert report.rms((report.t > GARBAGE_S) & (report.t < GARBAGE_S + 5)) < 0.15
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -36,7 +37,7 @@ def oracle(events: list[ImuEvent], start: NominalState) -> list[NominalState]:
     s = start.copy()
     states = [s.copy()]
     prev = (events[0].omega_b, events[0].f_b)
-    for a, b in zip(events, events[1:], strict=False):
+    for a, b in itertools.pairwise(events):
         propagate(s, b.omega_b, b.f_b, b.t - a.t, INS, prev=prev)
         prev = (b.omega_b, b.f_b)
         states.append(s.copy())

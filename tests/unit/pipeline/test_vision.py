@@ -72,7 +72,8 @@ def test_messages_carry_the_prediction_and_the_covariance_diagonal_in_place() ->
     assert list(vse.covariance) == pytest.approx(list(P[3:6, 3:6].reshape(9)), rel=1e-6)
 
 
-@pytest.mark.parametrize(("imu_hz", "rate_hz", "expected_hz"), [(100, 30, 30), (50, 30, 25), (200, 50, 40), (100, 5, 5)])
+@pytest.mark.parametrize(("imu_hz", "rate_hz", "expected_hz"),
+                         [(100, 30, 30), (50, 30, 25), (200, 50, 40), (100, 5, 5)])
 def test_rate_follows_the_setting_on_sample_times_never_closer_than_25_ms(imu_hz: int, rate_hz: float,
                                                                          expected_hz: float) -> None:
     out = VisionOutput(VisionSettings(rate_hz=rate_hz, speed_estimate=False))
