@@ -30,14 +30,16 @@ def _cmd_check_config(args: argparse.Namespace) -> int:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     import asyncio
+    import os
 
     from quadlocd.config import load_config
+    from quadlocd.daemon import SIM_CLOCK_ENV
     from quadlocd.daemon import main as daemon_main
     from quadlocd.logsetup import setup_logging
 
     cfg = load_config(args.config)
     setup_logging(cfg.logging.level, cfg.logging.format)
-    return asyncio.run(daemon_main(cfg))
+    return asyncio.run(daemon_main(cfg, os.environ.get(SIM_CLOCK_ENV)))
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:

@@ -163,7 +163,7 @@ class Daemon:
             on_fc_reboot=self._on_fc_reboot,
         )
         self.marvelmind = MarvelmindSession(cfg.marvelmind.port, cfg.marvelmind.baud, self._on_marvelmind_bytes,
-                                            _ignore, cfg.marvelmind.latency_ms * 1e-3) \
+                                            _ignore, cfg.marvelmind.latency_ms * 1e-3, decode=False) \
             if cfg.marvelmind.enabled else None
         fl = cfg.flow
         self.flow = Sfm3000Session(bus_factory or functools.partial(open_bus, fl.bus), fl.address, fl.rate_hz, 1,
@@ -399,8 +399,26 @@ def _ignore(_: object) -> None:
     """The sessions' decoded events are not used: the pipeline decodes the same bytes (recorded order)."""
 
 
-async def main(cfg: Config) -> int:
-    """The daemon until SIGTERM/SIGINT; the exit code."""
+SIM_CLOCK_ENV: Final = "QUADLOCD_SIM_CLOCK"
+"""Environment variable ``START_UNIX_S:SPEEDUP:WALL_T0``: run on a simulator's sped-up clock, which
+reads ``START_UNIX_S`` at UNIX wall time ``WALL_T0`` (docs/daemon.md)."""
+
+
+def sim_clock(spec: str) -> clock.ScaledClock:
+    """The clock of :data:`SIM_CLOCK_ENV`, e.g. ``1767225600.0:10:1797000000.0``."""
+    try:
+        start, speedup, wall_t0 = (float(x) for x in spec.split(":"))
+        return clock.ScaledClock(start, speedup, wall_t0)
+    except ValueError:
+        raise InputError(f"{SIM_CLOCK_ENV}={spec!r}: expected START_UNIX_S:SPEEDUP:WALL_T0 with SPEEDUP > 0") \
+            from None
+
+
+async def main(cfg: Config, sim_clock_spec: str | None = None) -> int:
+    """The daemon until SIGTERM/SIGINT; the exit code. ``sim_clock_spec``: see :data:`SIM_CLOCK_ENV`."""
+    if sim_clock_spec:
+        clock.install(sim_clock(sim_clock_spec))
+        _log.warning("running on a simulator clock", spec=sim_clock_spec)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -31,8 +31,10 @@ class MarvelmindSession:
     """Reads a hedgehog (or modem) at pyserial ``url`` and emits its sensor events.
 
     ``latency_s``: known delay of the data behind the measurement instant, s (config
-    ``latency_ms`` / 1000). Callbacks run on the event loop; an exception from one is treated
-    like a lost link (logged with its traceback, then reconnect).
+    ``latency_ms`` / 1000). ``decode`` False: bytes only (the owner decodes them itself, as the
+    daemon does through its pipeline); ``on_event`` is then never called. Callbacks run on the
+    event loop; an exception from one is treated like a lost link (logged with its traceback,
+    then reconnect).
     """
 
     def __init__(
@@ -44,12 +46,14 @@ class MarvelmindSession:
         latency_s: float,
         *,
         backoff: Backoff | None = None,
+        decode: bool = True,
     ) -> None:
         self.url = url
         self.baud = baud
         self.latency_s = latency_s
         self._on_bytes = on_bytes
         self._on_event = on_event
+        self._decode = decode
         self.decoder = MarvelmindDecoder()
         """The session's decoder; its ``stats`` count frames and decode errors."""
         self._reconnect = Reconnect(f"marvelmind {url}", backoff)
@@ -77,6 +81,8 @@ class MarvelmindSession:
             counters["bytes"] += len(chunk.data)
             counters["reads"] += 1
             self._on_bytes(chunk.t, chunk.data)
+            if not self._decode:
+                continue
             t = chunk.t - self.latency_s
             for frame in self.decoder.feed(chunk.data):
                 event = frame_to_event(frame, t)

@@ -61,7 +61,7 @@ from quadlocd.core.events import (
     SensorEvent,
     Source,
 )
-from quadlocd.core.frames import dcm_from_quat, earth_rate_n, euler_from_dcm, map_to_ned, quat_from_euler
+from quadlocd.core.frames import dcm_from_quat, earth_rate_n, map_to_ned, quat_from_euler
 from quadlocd.core.outputs import AidStatus, Mode, NavSolution
 from quadlocd.core.units import baro_height_m
 from quadlocd.estimation import kalman
@@ -74,11 +74,11 @@ from quadlocd.estimation.measurements.body_velocity import body_velocity, sensor
 from quadlocd.estimation.measurements.heading import heading
 from quadlocd.estimation.measurements.height import baro_height
 from quadlocd.estimation.measurements.position import position
-from quadlocd.estimation.measurements.ranges import beacon_range
+from quadlocd.estimation.measurements.ranges import beacon_ranges
 from quadlocd.estimation.measurements.zero_velocity import zaru, zupt
 from quadlocd.estimation.multilateration import multilaterate
 from quadlocd.estimation.params import EstimatorParams, HeadingSource, PositionSource
-from quadlocd.estimation.process import continuous_F, noise_diag, propagate_covariance
+from quadlocd.estimation.process import CovariancePropagator
 from quadlocd.estimation.qc import HeightChangeDetector, forward_velocity_sigma, vertical_velocity_sigma
 from quadlocd.estimation.state import BA, BG, DP, DV, N_STATES, PSI, Array, NominalState, correct
 from quadlocd.estimation.strapdown import propagate
@@ -107,8 +107,8 @@ class _StillDetector:
         self.accel_var = accel_std**2
         self.gyro_var = gyro_std**2
         self.samples: deque[tuple[float, Array]] = deque()
-        self._sum = np.zeros(6)
-        self._sq = np.zeros(6)
+        """(t, [d, d^2]) per sample in the window: d = [omega_b, f_b] minus the reference (12,)."""
+        self._sums = np.zeros(12)  # sums of d (6) and of d^2 (6)
         self._ref: Array | None = None
         self.still_since: float | None = None
 
@@ -117,20 +117,22 @@ class _StillDetector:
         if self._ref is None:
             self._ref = x  # sums are taken about a reference to keep the variance exact
         d = x - self._ref
+        dd = np.concatenate((d, d * d))
         s = self.samples
-        s.append((t, d))
-        self._sum += d
-        self._sq += d * d
+        s.append((t, dd))
+        sums = self._sums
+        sums += dd
         while s and s[0][0] < t - self.window_s:
-            _, old = s.popleft()
-            self._sum -= old
-            self._sq -= old * old
+            sums -= s.popleft()[1]
         still = False
         n = len(s)
         if n >= 5 and t - s[0][0] >= 0.8 * self.window_s:
-            mean = self._sum / n
-            var = self._sq / n - mean * mean
-            still = bool(np.max(var[3:]) < self.accel_var and np.max(var[:3]) < self.gyro_var)
+            m0, m1, m2, m3, m4, m5, q0, q1, q2, q3, q4, q5 = sums.tolist()
+            m0, m1, m2, m3, m4, m5 = m0 / n, m1 / n, m2 / n, m3 / n, m4 / n, m5 / n
+            av, gv = self.accel_var, self.gyro_var
+            # var = E[d^2] - E[d]^2 per axis; a NaN variance is not still.
+            still = (q3 / n - m3 * m3 < av and q4 / n - m4 * m4 < av and q5 / n - m5 * m5 < av
+                     and q0 / n - m0 * m0 < gv and q1 / n - m1 * m1 < gv and q2 / n - m2 * m2 < gv)
         if not still:
             self.still_since = None
         elif self.still_since is None:
@@ -140,7 +142,7 @@ class _StillDetector:
     def means(self) -> tuple[Array, Array]:
         """Mean gyro rate and specific force over the window."""
         assert self._ref is not None
-        mean = self._ref + self._sum / max(1, len(self.samples))
+        mean = self._ref + self._sums[:6] / max(1, len(self.samples))
         return mean[:3], mean[3:]
 
 
@@ -151,7 +153,7 @@ class Estimator:
         self.p = params
         self.counters = FusionCounters()
         self.reset_counter = 0
-        self._q_diag = noise_diag(params.noise)
+        self._cov = CovariancePropagator(params.ins, params.noise)
         self._omega_ie_n = earth_rate_n(params.ins.lat_rad)
         self._axes = sensor_axes(params.flow_axis_body)
         self._flow_lever = np.asarray(params.flow_lever_body_m, dtype=float)
@@ -164,6 +166,8 @@ class Estimator:
         self._range_gate = chi2_quantile(1, params.gate_probability)
         self._pos_gate = chi2_quantile(3, params.gate_probability)
         self._beacons: dict[int, Array] = {}
+        self._beacon_rows: dict[tuple[int, ...], Array] = {}
+        """NED positions (k, 3) of the beacons of an address tuple (cleared when the beacons change)."""
         self._still = _StillDetector(params.still_window_s, params.still_accel_std_mps2, params.still_gyro_std_radps)
         self._height_change: HeightChangeDetector | None = None
         self._baro_rate = _RateEstimator()
@@ -226,6 +230,7 @@ class Estimator:
         if isinstance(event, BeaconPositionsEvent):
             for address, p_m in event.beacons.items():
                 self._beacons[address] = map_to_ned(p_m, self.p.map_yaw_deg, self.p.map_origin_ned_m)
+            self._beacon_rows.clear()
             return []
         if isinstance(event, BaroEvent):
             return self._baro(event)
@@ -324,7 +329,7 @@ class Estimator:
             return []
         self._propagate(ev.t, ev.omega_b, ev.f_b)
         if self._ahrs is not None:
-            roll, pitch, _ = euler_from_dcm(dcm_from_quat(self.state.q_nb))
+            roll, pitch, _ = _euler(self.state.q_nb)
             self._ahrs.update_gyro(ev.t, ev.omega_b - self.state.b_g, roll, pitch)
         out: list[Output] = []
         # A steady IMU also means steady *flight*: a constant velocity in a straight line is as quiet as
@@ -351,16 +356,18 @@ class Estimator:
     def _propagate(self, t: float, omega_b: Array, f_b: Array) -> None:
         assert self.t is not None
         dt = t - self.t
-        F = continuous_F(self.state, f_b, self.p.ins, self.p.noise)
-        propagate(self.state, omega_b, f_b, dt, self.p.ins, prev=self._last_imu)
-        q = self._q_diag
-        rate = float(np.linalg.norm(omega_b - self.state.b_g))
+        wx, wy, wz = omega_b.tolist()
+        gx, gy, gz = self.state.b_g.tolist()
+        wx, wy, wz = wx - gx, wy - gy, wz - gz
+        rate = math.sqrt(wx * wx + wy * wy + wz * wz)
+        extra = 0.0
         if rate > 0.05:
             # Unestimated gyro scale-factor and cross-axis errors turn rotation into attitude error:
             # modelled as extra attitude noise proportional to the rate, correlated over rate_error_tau_s.
-            q = q.copy()
-            q[PSI] += (self.p.gyro_scale_uncertainty * rate) ** 2 * self.p.rate_error_tau_s
-        self.P = propagate_covariance(self.P, F, dt, q)
+            extra = (self.p.gyro_scale_uncertainty * rate) ** 2 * self.p.rate_error_tau_s
+        # The covariance step linearises about the state at the start of the step: before the strapdown.
+        self.P = self._cov.step(self.P, self.state, f_b, dt, extra)
+        propagate(self.state, omega_b, f_b, dt, self.p.ins, prev=self._last_imu)
         self._last_imu = (omega_b, f_b)
         self.t = t
 
@@ -376,21 +383,24 @@ class Estimator:
         return True
 
     def _check_health(self, t: float) -> None:
-        d = np.diag(self.P)
-        if not (np.all(np.isfinite(d)) and np.all(d > 0.0)) or not np.all(np.isfinite(self.state.p_n)):
+        d = self.P.diagonal()
+        px, py, pz = self.state.p_n.tolist()
+        # min and max propagate NaN: this is "every variance finite and positive".
+        if not (d.min() > 0.0 and d.max() < math.inf) \
+                or not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
             raise EstimatorDivergenceError("covariance or state not finite")
         if self.p.strategy.position_updates and self.mode is Mode.AIDED \
                 and t - self._last_position_t > self.p.dead_reckoning_timeout_s:
             self.mode = Mode.DEAD_RECKONING
-        if float(np.max(d[DP])) > 1e6:
+        if max(d[:3].tolist()) > 1e6:
             raise EstimatorDivergenceError("position uncertainty beyond 1 km")
 
     def _solution(self) -> NavSolution:
         assert self.t is not None
-        c_nb = dcm_from_quat(self.state.q_nb)
+        st = self.state
         return NavSolution(
-            t=self.t, p_n=self.state.p_n.copy(), v_n=self.state.v_n.copy(), q_nb=self.state.q_nb.copy(),
-            euler=euler_from_dcm(c_nb), P=self.P.copy(), mode=self.mode,
+            t=self.t, p_n=st.p_n.copy(), v_n=st.v_n.copy(), q_nb=st.q_nb.copy(),
+            euler=_euler(st.q_nb), P=self.P.copy(), mode=self.mode,
             since_position_s=self.t - self._last_position_t, reset_counter=self.reset_counter,
         )
 
@@ -398,32 +408,16 @@ class Estimator:
     def _fuse_sequential(self, source: str, kind: str, t: float, m: Measurement,
                          gates: list[float]) -> AidStatus:
         """Fuse the components of ``m`` one at a time, each refused if |normalised innovation| > its gate."""
-        dx = np.zeros(N_STATES)
-        P = self.P
-        innovations, variances, ratios = [], [], []
-        fused_any, rejected_any = False, False
-        for i in range(len(m.z)):
-            h = m.H[i]
-            r = float(m.R[i, i])
-            nu = float(m.z[i]) - float(h @ dx)
-            s = float(h @ P @ h) + r
-            ratio = abs(nu) / math.sqrt(s) / gates[i]
-            innovations.append(nu)
-            variances.append(s)
-            ratios.append(ratio)
-            if ratio > 1.0:
-                rejected_any = True
-                continue
-            res = kalman.update_scalar(P, float(m.z[i]), h, r, dx)
-            dx, P = res.dx, res.P
-            fused_any = True
+        res = kalman.update_sequential(self.P, m.z, m.H, m.R.diagonal(), gates)
+        fused_any = res.fused > 0
+        rejected_any = res.fused < len(res.ratio)
         if fused_any:
-            self.P = P
-            correct(self.state, dx)
+            self.P = res.P
+            correct(self.state, res.dx)
             self.counters.fused[source] += 1
         if rejected_any:
             self.counters.rejected[source] += 1
-        return AidStatus(source, kind, t, tuple(innovations), tuple(variances), max(ratios), fused_any,
+        return AidStatus(source, kind, t, tuple(res.innovation), tuple(res.variance), max(res.ratio), fused_any,
                          rejected_any)
 
     def _fuse_batch(self, source: str, kind: str, t: float, m: Measurement, nis_gate: float) -> AidStatus:
@@ -456,7 +450,7 @@ class Estimator:
         if not self._advance_to(ev.t):
             return []
         assert self._field_dip is not None
-        roll, pitch, _ = euler_from_dcm(dcm_from_quat(self.state.q_nb))
+        roll, pitch, _ = _euler(self.state.q_nb)
         self._learn_field(m_cal, roll, pitch)
         if self._ahrs is not None:
             self._ahrs.update_mag(ev.t, m_cal, roll, pitch)
@@ -550,7 +544,7 @@ class Estimator:
         bucket = [v for (tf, v) in self._flow_bucket if tf >= t - _FLOW_MAX_AGE_S]
         self._flow_bucket.clear()
         rows: list[int] = []
-        v_f_raw = float(np.mean(bucket)) if bucket else math.nan
+        v_f_raw = sum(bucket) / len(bucket) if bucket else math.nan
         if strategy.forward_velocity and bucket:
             rows.append(0)
         aided = self.mode is Mode.AIDED
@@ -565,7 +559,7 @@ class Estimator:
         if not rows or still or self._last_imu is None:
             return []
         c_nb = dcm_from_quat(self.state.q_nb)
-        roll, pitch, _ = euler_from_dcm(c_nb)
+        roll, pitch, _ = _euler(self.state.q_nb)
         qc = self.p.qc
         sigma_f = forward_velocity_sigma(pitch, qc) if strategy.quality_control else qc.sigma_vf_mps
         alpha = self._alpha if self._alpha is not None else 0.0
@@ -588,7 +582,7 @@ class Estimator:
         if t - self._last_position_t > 0.2 or abs(roll) > math.radians(10) or abs(pitch) > math.radians(10):
             return
         v_b = self._axes @ (c_nb.T @ self.state.v_n)
-        if v_b[0] < 0.3 or abs(v_b[1]) > 0.3 * v_b[0] or float(np.max(np.diag(self.P)[DV])) > 0.05**2:
+        if v_b[0] < 0.3 or abs(v_b[1]) > 0.3 * v_b[0] or float(self.P.diagonal()[DV].max()) > 0.05**2:
             return
         self._online_cal.add(v_f_raw, float(v_b[0]))
 
@@ -606,7 +600,7 @@ class Estimator:
                   or self._first_rejection_t is not None or self._reject_share > 0.2 or returning)
         if len(known) >= _MIN_RANGES and wanted:
             guess = None if self._last_fix is None else self._last_fix[1]
-            mlat = multilaterate([d for _, d in known], np.array([self._beacons[a] for a, _ in known]), guess)
+            mlat = multilaterate([d for _, d in known], self._beacon_matrix(known), guess)
             if mlat.ok:
                 self._note_fix(ev.t, mlat.p_n)
                 self._fix_consistent = len(known) > _MIN_RANGES and mlat.residual_rms_m < 2.0 * self.p.range_sigma_m
@@ -628,24 +622,32 @@ class Estimator:
             m = position(self.state, mlat.p_n, self._antenna, cov)
             return self._position_status(ev.t, self._fuse_batch(Source.MARVELMIND, "position", ev.t, m,
                                                                 self._pos_gate))
-        rows = [beacon_range(self.state, d, self._beacons[a], self._antenna, self.p.range_sigma_m) for a, d in known]
+        m = beacon_ranges(self.state, [d for _, d in known], self._beacon_matrix(known), self._antenna,
+                          self.p.range_sigma_m)
         # Most consistent first: each accepted range sharpens the gate for the next (NLoS outliers last).
-        rows.sort(key=lambda r: abs(float(r.z[0])))
-        m = Measurement(np.concatenate([r.z for r in rows]), np.vstack([r.H for r in rows]),
-                        np.diag([float(r.R[0, 0]) for r in rows]))
+        m = m.select(np.argsort(np.abs(m.z), kind="stable"))
         gate = math.sqrt(self._range_gate)
         return self._position_status(ev.t, self._fuse_sequential(Source.MARVELMIND, "range", ev.t, m,
-                                                                 [gate] * len(rows)))
+                                                                 [gate] * len(known)))
+
+    def _beacon_matrix(self, known: list[tuple[int, float]]) -> Array:
+        """NED positions (k, 3) of the beacons of ``known`` ((address, range) pairs), in that order."""
+        key = tuple(a for a, _ in known)
+        rows = self._beacon_rows.get(key)
+        if rows is None:
+            rows = self._beacon_rows[key] = np.array([self._beacons[a] for a in key])
+        return rows
 
     def _hedge(self, ev: HedgePositionEvent) -> list[Output]:
         self._seen_marvelmind = True
+        # The hedgehog's own fix is used only as the position source, or while no beacon is known.
+        if not (self.p.position_source is PositionSource.HEDGEHOG or not self._beacons):
+            return []
         p_n = map_to_ned(ev.p_m, self.p.map_yaw_deg, self.p.map_origin_ned_m)
-        if self.p.position_source is PositionSource.HEDGEHOG or not self._beacons:
-            self._note_fix(ev.t, p_n)
+        self._note_fix(ev.t, p_n)
         if not self.initialised or not self.p.strategy.position_updates:
             return []
-        if (self.p.position_source is not PositionSource.HEDGEHOG and self._beacons) \
-                or ev.t < self._next_position_t or not self._advance_to(ev.t):
+        if ev.t < self._next_position_t or not self._advance_to(ev.t):
             return []
         self._next_position_t = ev.t + 1.0 / self.p.position_update_hz
         m = position(self.state, p_n, self._antenna, np.eye(3) * self.p.position_sigma_m**2)
@@ -711,6 +713,15 @@ class Estimator:
         self._last_position_t = t
         self.reset_counter += 1
         self.counters.resets["reposition"] += 1
+
+
+def _euler(q_nb: Array) -> tuple[float, float, float]:
+    """ZYX Euler angles (roll, pitch, yaw; rad) of ``q_nb``: ``euler_from_dcm(dcm_from_quat(q_nb))`` without the DCM."""
+    w, x, y, z = q_nb.tolist()
+    roll = math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+    pitch = -math.asin(max(-1.0, min(1.0, 2 * (x * z - w * y))))
+    yaw = math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+    return roll, pitch, (math.pi if yaw == -math.pi else yaw)
 
 
 class _RateEstimator:

@@ -138,6 +138,7 @@ class OnlineFlowCalibration:
         self._lam = forgetting
         self._params = params or FlowCalParams()
         self._m = _Moments()
+        self._fit: FlowFit | None = None  # estimate() of the current moments
 
     def add(self, v_f: float, v_ref: float, weight: float = 1.0) -> None:
         """Add one sample: flow speed and reference speed along the tube (m/s), relative weight."""
@@ -148,6 +149,7 @@ class OnlineFlowCalibration:
         dx, dy = v_ref - m.mx, v_f - m.my
         mx = m.mx + weight / sw * dx
         my = m.my + weight / sw * dy
+        self._fit = None
         self._m = _Moments(
             sw, lam * lam * m.sw2 + weight * weight, mx, my,
             lam * m.sxx + weight * dx * (v_ref - mx),
@@ -157,7 +159,9 @@ class OnlineFlowCalibration:
 
     def estimate(self) -> FlowFit:
         """The calibration from the samples so far (refused, with the reason, until the minimums hold)."""
-        return _solve(self._m, self._params)
+        if self._fit is None:
+            self._fit = _solve(self._m, self._params)
+        return self._fit
 
 
 @dataclass(frozen=True)

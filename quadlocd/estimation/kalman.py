@@ -14,6 +14,7 @@ is never inverted. The inputs are not modified.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,29 +64,94 @@ def update(P: Array, z: Array, H: Array, R: Array) -> UpdateResult:
     return UpdateResult(K @ z, 0.5 * (P_new + P_new.T), z, S, z / np.sqrt(np.diag(S)), nis)
 
 
+def _joseph_rank_one(P: Array, u: Array, s: float, k: Array) -> Array:
+    """``(I - k h^T) P (I - k h^T)^T + r k k^T`` for ``u = P h``, ``s = h^T P h + r``, any gain ``k``.
+
+    Expanded, it is ``P - k u^T - u k^T + s k k^T = P - (k w^T + w k^T)`` with ``w = u - (s/2) k``;
+    ``kw + kw^T`` with ``kw = k w^T`` is exactly symmetric: a symmetric ``P`` stays exactly symmetric.
+    """
+    w = u - (0.5 * s) * k
+    kw = k[:, None] * w
+    return P - (kw + kw.T)
+
+
 def update_scalar(P: Array, z: float, h_row: Array, r: float, dx_prior: Array | None = None) -> UpdateResult:
     """Update with one scalar component: innovation ``z``, Jacobian row ``h_row`` (n,), variance ``r``.
 
     For sequential processing of a measurement with diagonal R, pass the previous result's
     ``dx`` as ``dx_prior`` (the innovation becomes ``z - h_row . dx_prior`` and the returned
     ``dx`` includes ``dx_prior``) and its ``P``; the end result equals :func:`update` and the
-    scalar NIS values add up to its NIS. O(n^2) flops (a rank-one Joseph update), but with
-    n = 15 numpy's per-call overhead makes one batch :func:`update` faster for up to a few rows,
-    and batch is also the more robust near the limits of double precision: use this one when
-    components are accepted or rejected one by one.
+    scalar NIS values add up to its NIS. O(n^2) flops (a rank-two Joseph update); for several
+    components with per-component gates use :func:`update_sequential`.
     """
-    Ph = P @ h_row
-    s = float(h_row @ Ph) + r
+    Ph = P.dot(h_row)
+    s = float(h_row.dot(Ph)) + r
     if not s > 0.0:
         raise EstimatorDivergenceError(f"innovation variance not positive ({s})")
-    nu = z if dx_prior is None else z - float(h_row @ dx_prior)
+    nu = z if dx_prior is None else z - float(h_row.dot(dx_prior))
     k = Ph / s
     dx = k * nu if dx_prior is None else dx_prior + k * nu
-    AP = P - k[:, None] * Ph  # (I - k h^T) P
-    APh = Ph - (s - r) * k  # (I - k h^T) P h
-    P_new = AP - (APh - r * k)[:, None] * k  # (I - k h^T) P (I - k h^T)^T + r k k^T
     nis = nu * nu / s
     if not math.isfinite(nis):
         raise EstimatorDivergenceError("non-finite innovation")
-    return UpdateResult(dx, 0.5 * (P_new + P_new.T), np.array([nu]), np.array([[s]]),
+    return UpdateResult(dx, _symmetric(_joseph_rank_one(P, Ph, s, k)), np.array([nu]), np.array([[s]]),
                         np.array([nu / math.sqrt(s)]), nis)
+
+
+@dataclass(frozen=True, slots=True)
+class SequentialResult:
+    """Outcome of :func:`update_sequential` (m components, n states)."""
+
+    dx: Array
+    """Error-state estimate (n,) of the accepted components (zero if none)."""
+    P: Array
+    """Covariance (n, n) after the accepted components (the input array itself if none)."""
+    innovation: list[float]
+    """Per component, ``z_i - h_i . dx`` with ``dx`` from the components before it."""
+    variance: list[float]
+    """Per component, ``s_i = h_i P h_i + r_i`` with ``P`` after the components before it."""
+    ratio: list[float]
+    """Per component, ``|innovation_i| / sqrt(variance_i) / gates_i``: above 1 it was refused."""
+    fused: int
+    """Number of accepted components."""
+
+
+def update_sequential(P: Array, z: Array, H: Array, r: Array, gates: Sequence[float]) -> SequentialResult:
+    """Scalar updates with the components of ``z`` (m,) in order, rows of ``H`` (m, n), variances ``r`` (m,).
+
+    Component i is refused (skipped) when its normalised innovation, given the components
+    accepted before it, exceeds ``gates[i]``; each accepted one is a :func:`update_scalar` step.
+    ``P`` is not modified. Raises :class:`EstimatorDivergenceError` for a
+    non-positive innovation variance or a NaN innovation.
+    """
+    dx = np.zeros(P.shape[0])
+    innovations: list[float] = []
+    variances: list[float] = []
+    ratios: list[float] = []
+    fused = 0
+    for h, z_i, r_i, gate in zip(H, z.tolist(), r.tolist(), gates, strict=True):
+        u = P.dot(h)
+        s = float(h.dot(u)) + r_i
+        if not s > 0.0:
+            raise EstimatorDivergenceError(f"innovation variance not positive ({s})")
+        nu = z_i - float(h.dot(dx))
+        ratio = abs(nu) / math.sqrt(s) / gate
+        innovations.append(nu)
+        variances.append(s)
+        ratios.append(ratio)
+        if ratio > 1.0:
+            continue
+        if math.isnan(ratio):
+            raise EstimatorDivergenceError("non-finite innovation")
+        k = u / s
+        dx += nu * k
+        P = _joseph_rank_one(P, u, s, k)
+        fused += 1
+    return SequentialResult(dx, _symmetric(P) if fused else P, innovations, variances, ratios, fused)
+
+
+def _symmetric(P: Array) -> Array:
+    """``(P + P^T) / 2``: exactly ``P`` when ``P`` is already exactly symmetric."""
+    out = P + P.T
+    out *= 0.5
+    return out

@@ -29,13 +29,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadlocd.core.events import ImuEvent
-from quadlocd.core.frames import dcm_from_quat, quat_conj, quat_mul, quat_normalize
+from quadlocd.core.frames import dcm_from_quat, quat_conj, quat_mul
 from quadlocd.core.outputs import NavSolution
 from quadlocd.estimation.state import Array, NominalState
 from quadlocd.estimation.strapdown import InsParams, propagate
 
 _MATCH_S = 1e-6
 """Largest difference between a solution's time and a history time still taken as the same instant, s."""
+
+
+def _left_product(p: Array) -> Array:
+    """The 4x4 matrix ``L`` with ``p * q = L @ q`` (Hamilton, scalar first)."""
+    w, x, y, z = (float(v) for v in p)
+    return np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
 
 
 @dataclass(frozen=True, slots=True)
@@ -119,8 +125,8 @@ class OutputPredictor:
         dp_f = self._p[later] - self._p[i] - self._v[i] * tau - 0.5 * tau * g_tau
         self._v[later] = sol.v_n + dv_f @ rot.T + g_tau
         self._p[later] = sol.p_n + sol.v_n * tau + dp_f @ rot.T + 0.5 * tau * g_tau
-        for j in range(i + 1, n):
-            self._q[j] = quat_normalize(quat_mul(dq, self._q[j]))
+        q = self._q[later] @ _left_product(dq).T
+        self._q[later] = q / np.linalg.norm(q, axis=1)[:, None]
         last = n - 1
         s.p_n[:] = self._p[last]
         s.v_n[:] = self._v[last]

@@ -34,9 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from quadlocd.core.frames import dcm_from_quat
 from quadlocd.core.units import DEG, G0
-from quadlocd.estimation.state import BA, BG, DV, N_STATES, PSI, Array, NominalState
+from quadlocd.estimation.state import BA, BG, DP, DV, N_STATES, PSI, Array, NominalState
 from quadlocd.estimation.strapdown import InsParams
 
 N_NOISE = 12
@@ -114,20 +113,60 @@ def _flat_indices(entries: list[tuple[int, int]]) -> NDArray[np.intp]:
 
 
 def _skew_entries(r0: int, c0: int) -> list[tuple[int, int]]:
-    """Positions of the six non-zero entries of a skew block, in the order ``_skew_values`` fills them."""
+    """Positions of the six non-zero entries of a skew block, in the order of ``[-z, y, z, -x, -y, x]``."""
     return [(r0, c0 + 1), (r0, c0 + 2), (r0 + 1, c0), (r0 + 1, c0 + 2), (r0 + 2, c0), (r0 + 2, c0 + 1)]
 
 
-def _skew_values(x: float, y: float, z: float) -> list[float]:
-    return [-z, y, z, -x, -y, x]
+def _block_entries(r0: int, c0: int) -> list[tuple[int, int]]:
+    """Positions of a dense 3x3 block, row by row."""
+    return [(r0 + i, c0 + j) for i in range(3) for j in range(3)]
 
 
-# The entries continuous_F fills, in order: the four skew blocks, the gravity gradient, the bias diagonals.
-_F_IDX = _flat_indices(
+# The entries of F that depend on the state, in the order _varying_F returns them: the four skew
+# blocks (DP-DP, DV-DV, DV-PSI, PSI-PSI), then C_nb (DV-BA) and -C_nb (PSI-BG).
+_F_VARYING = _flat_indices(
     _skew_entries(0, 0) + _skew_entries(3, 3) + _skew_entries(3, 6) + _skew_entries(6, 6)
-    + [(5, 2)] + [(i, i) for i in range(9, 15)]
+    + _block_entries(3, 12) + _block_entries(6, 9)
 )
-_F_EYE_DP_DV = _flat_indices([(i, 3 + i) for i in range(3)])
+
+
+def _constant_F(params: InsParams, noise: ProcessNoise) -> Array:
+    """``F`` with only its state-independent entries: dp/dv = I, the gravity gradient, the bias decay."""
+    F = np.zeros((N_STATES, N_STATES))
+    F[DP, DV] = _I3
+    F[5, 2] = params.gravity_gradient()
+    F[BG, BG] = _I3 * (-1.0 / noise.gyro_bias_tau_s)
+    F[BA, BA] = _I3 * (-1.0 / noise.accel_bias_tau_s)
+    return F
+
+
+def _varying_F(state: NominalState, f_b: Array, params: InsParams) -> list[float]:
+    """Values of the :data:`_F_VARYING` entries at ``state`` for the raw specific force ``f_b`` (m/s^2, FRD)."""
+    qw, qx, qy, qz = state.q_nb.tolist()
+    # C_nb of q_nb (core.frames.dcm_from_quat written out).
+    c00, c01, c02 = 1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qw * qz), 2.0 * (qx * qz + qw * qy)
+    c10, c11, c12 = 2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qw * qx)
+    c20, c21, c22 = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
+    fx, fy, fz = f_b.tolist()
+    bx, by, bz = state.b_a.tolist()
+    fx, fy, fz = fx - bx, fy - by, fz - bz
+    fnx = c00 * fx + c01 * fy + c02 * fz
+    fny = c10 * fx + c11 * fy + c12 * fz
+    fnz = c20 * fx + c21 * fy + c22 * fz
+    vn, ve, _ = state.v_n.tolist()
+    h = params.alt_m - float(state.p_n[2])
+    rn_h = params.r_n + h
+    en_n, en_e, en_d = ve / rn_h, -vn / (params.r_m + h), -ve * params.tan_lat / rn_h
+    in_n, in_d = params.we_north + en_n, params.we_down + en_d
+    cn, cd = in_n + params.we_north, in_d + params.we_down  # 2 omega_ie + omega_en (east: en_e)
+    return [
+        en_d, -en_e, -en_d, en_n, en_e, -en_n,  # DP, DP: -[omega_en x]
+        cd, -en_e, -cd, cn, en_e, -cn,  # DV, DV: -[(2 omega_ie + omega_en) x]
+        -fnz, fny, fnz, -fnx, -fny, fnx,  # DV, PSI: [f_n x]
+        in_d, -en_e, -in_d, in_n, en_e, -in_n,  # PSI, PSI: -[omega_in x]
+        c00, c01, c02, c10, c11, c12, c20, c21, c22,  # DV, BA: C_nb
+        -c00, -c01, -c02, -c10, -c11, -c12, -c20, -c21, -c22,  # PSI, BG: -C_nb
+    ]
 
 
 def continuous_F(state: NominalState, f_b: Array, params: InsParams, noise: ProcessNoise) -> Array:
@@ -136,32 +175,14 @@ def continuous_F(state: NominalState, f_b: Array, params: InsParams, noise: Proc
     Evaluate it with the state at the start of the step it discretises, with the step's mean
     specific force.
     """
-    C = dcm_from_quat(state.q_nb)
-    fnx, fny, fnz = (C @ (f_b - state.b_a)).tolist()
-    vn, ve, _ = state.v_n.tolist()
-    h = params.alt_m - float(state.p_n[2])
-    rn_h = params.r_n + h
-    en_n, en_e, en_d = ve / rn_h, -vn / (params.r_m + h), -ve * params.tan_lat / rn_h
-    in_n, in_d = params.we_north + en_n, params.we_down + en_d
-    kg, ka = -1.0 / noise.gyro_bias_tau_s, -1.0 / noise.accel_bias_tau_s
-    F = np.zeros((N_STATES, N_STATES))
-    F.flat[_F_IDX] = (
-        _skew_values(-en_n, -en_e, -en_d)  # DP, DP: -[omega_en x]
-        + _skew_values(-(in_n + params.we_north), -en_e, -(in_d + params.we_down))  # DV, DV: -[(2 w_ie + w_en) x]
-        + _skew_values(fnx, fny, fnz)  # DV, PSI: [f_n x]
-        + _skew_values(-in_n, -en_e, -in_d)  # PSI, PSI: -[omega_in x]
-        + [params.gravity_gradient(), kg, kg, kg, ka, ka, ka]
-    )
-    F.flat[_F_EYE_DP_DV] = 1.0
-    F[DV, BA] = C
-    F[PSI, BG] = -C
+    F = _constant_F(params, noise)
+    F.reshape(-1)[_F_VARYING] = _varying_F(state, f_b, params)
     return F
 
 
 def transition_matrix(F: Array, dt: float) -> Array:
     """``Phi = I + F dt + (F dt)^2 / 2`` (N_STATES, N_STATES)."""
-    A = F * dt
-    return _I15 + A + 0.5 * (A @ A)
+    return _Workspace().transition(F, dt)
 
 
 def propagate_covariance(P: Array, F: Array, dt: float, q_diag: Array) -> Array:
@@ -170,10 +191,75 @@ def propagate_covariance(P: Array, F: Array, dt: float, q_diag: Array) -> Array:
     Uses ``Phi P Phi^T + (Phi Qn Phi^T + Qn) dt/2 = Phi (P + Qn dt/2) Phi^T + Qn dt/2`` with
     ``Qn = diag(q_diag)``: one congruence instead of two.
     """
-    Phi = transition_matrix(F, dt)
-    half_q = (0.5 * dt) * q_diag
-    M = P.copy()
-    M.flat[:: N_STATES + 1] += half_q
-    out = Phi @ M @ Phi.T
-    out.flat[:: N_STATES + 1] += half_q
-    return 0.5 * (out + out.T)
+    ws = _Workspace()
+    return ws.congruence(P, ws.transition(F, dt), (0.25 * dt) * q_diag)
+
+
+def _diagonal_view(M: Array) -> Array:
+    """A writable view of the diagonal of the square C-contiguous ``M``."""
+    n = M.shape[0]
+    return np.lib.stride_tricks.as_strided(M, shape=(n,), strides=((n + 1) * M.itemsize,))
+
+
+class _Workspace:
+    """Preallocated 15x15 buffers for :meth:`transition` and :meth:`congruence` (no allocation but the result)."""
+
+    def __init__(self) -> None:
+        self.A = np.empty((N_STATES, N_STATES))
+        self.Phi = np.empty((N_STATES, N_STATES))
+        self.T = np.empty((N_STATES, N_STATES))
+        self.M = np.empty((N_STATES, N_STATES))
+        self.out = np.empty((N_STATES, N_STATES))
+        self._M_diag = _diagonal_view(self.M)
+        self._out_diag = _diagonal_view(self.out)
+
+    def transition(self, F: Array, dt: float) -> Array:
+        """``Phi = (I + F dt) + (F dt)^2 / 2`` into the workspace (valid until the next call)."""
+        A, Phi, T = self.A, self.Phi, self.T
+        np.multiply(F, dt, out=A)
+        np.add(A, _I15, out=Phi)
+        np.dot(A, A, out=T)
+        T *= 0.5
+        Phi += T
+        return Phi
+
+    def congruence(self, P: Array, Phi: Array, quarter_q: Array) -> Array:
+        """``Phi (P + D) Phi^T + D`` with ``D = diag(2 quarter_q)``, symmetrised, as a new array.
+
+        The symmetrisation ``(X + X^T) / 2`` is done as ``X/2 + (X/2)^T`` with ``X/2`` computed from
+        ``P/2 + D/2``: scaling by 1/2 is exact, so this is the same result with one pass less.
+        """
+        M, T, out = self.M, self.T, self.out
+        np.multiply(P, 0.5, out=M)
+        self._M_diag += quarter_q
+        np.dot(Phi, M, out=T)
+        np.dot(T, Phi.T, out=out)
+        self._out_diag += quarter_q
+        return out + out.T
+
+
+class CovariancePropagator:
+    """The covariance step of every IMU sample, :func:`continuous_F` then :func:`propagate_covariance`,
+    with F's constant entries written once and every intermediate in preallocated buffers.
+    """
+
+    def __init__(self, params: InsParams, noise: ProcessNoise) -> None:
+        self.params = params
+        self.q_diag = noise_diag(noise)
+        self._F = _constant_F(params, noise)
+        self._F_flat = self._F.reshape(-1)
+        self._quarter_q = np.empty(N_STATES)
+        self._ws = _Workspace()
+
+    def step(self, P: Array, state: NominalState, f_b: Array, dt: float, extra_psi_psd: float = 0.0) -> Array:
+        """``P`` (N_STATES, N_STATES) propagated over ``dt`` s from ``state`` (at the step's start) with the raw
+        specific force ``f_b`` (m/s^2, FRD); ``extra_psi_psd`` ((rad/s)^2/Hz) is added to the attitude noise.
+        Returns a new array; ``P`` is not modified.
+        """
+        self._F_flat[_F_VARYING] = _varying_F(state, f_b, self.params)
+        quarter_q = self._quarter_q
+        np.multiply(self.q_diag, 0.25 * dt, out=quarter_q)
+        if extra_psi_psd:
+            quarter_q[PSI] = (0.25 * dt) * (self.q_diag[PSI] + extra_psi_psd)
+        ws = self._ws
+        return ws.congruence(P, ws.transition(self._F, dt), quarter_q)

@@ -23,6 +23,7 @@ is ``-1`` on ``PSI[2]`` (paper eq. 6 prints ``+1``; paper-notes.md explains why)
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -55,10 +56,32 @@ class NominalState:
 
 
 def correct(state: NominalState, dx: Array) -> None:
-    """Apply an estimated error state ``dx`` (N_STATES,) to ``state`` in place (see module docstring)."""
+    """Apply an estimated error state ``dx`` (N_STATES,) to ``state`` in place (see module docstring).
+
+    ``q_nb`` is replaced by a new array: ``normalize(q(psi) * q_nb)`` (core.frames' quat_from_rotvec,
+    quat_mul and quat_normalize written out in floats).
+    """
     state.p_n -= dx[DP]
     state.v_n -= dx[DV]
-    state.q_nb = quat_normalize(quat_mul(quat_from_rotvec(dx[PSI]), state.q_nb))
+    x, y, z = dx[PSI].tolist()
+    angle = math.sqrt(x * x + y * y + z * z)
+    if angle < 1e-8:
+        # Second-order series, normalised; exact to double precision for such small angles.
+        aw, ax, ay, az = 1.0 - angle * angle / 8.0, 0.5 * x, 0.5 * y, 0.5 * z
+        n = math.sqrt(aw * aw + ax * ax + ay * ay + az * az)
+        aw, ax, ay, az = aw / n, ax / n, ay / n, az / n
+    else:
+        sin_half = math.sin(0.5 * angle)
+        aw, ax, ay, az = math.cos(0.5 * angle), x / angle * sin_half, y / angle * sin_half, z / angle * sin_half
+    bw, bx, by, bz = state.q_nb.tolist()
+    qw = aw * bw - ax * bx - ay * by - az * bz
+    qx = aw * bx + ax * bw + ay * bz - az * by
+    qy = aw * by - ax * bz + ay * bw + az * bx
+    qz = aw * bz + ax * by - ay * bx + az * bw
+    n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    if qw < 0.0:
+        n = -n
+    state.q_nb = np.array([qw / n, qx / n, qy / n, qz / n])
     state.b_g += dx[BG]
     state.b_a += dx[BA]
 

@@ -30,17 +30,22 @@ def install(source: Callable[[], float] | None) -> Callable[[], float]:
 
 
 class ScaledClock:
-    """UNIX time that starts at ``start_unix_s`` now and runs ``speedup`` times as fast as the wall clock."""
+    """UNIX time that is ``start_unix_s`` at wall time ``wall_t0`` and runs ``speedup`` times as fast.
 
-    def __init__(self, start_unix_s: float, speedup: float) -> None:
+    ``wall_t0`` None: now, counted on ``time.monotonic()``; a ``time.time()`` value: counted on
+    ``time.time()``, so that two processes given the same values share the clock.
+    """
+
+    def __init__(self, start_unix_s: float, speedup: float, wall_t0: float | None = None) -> None:
         if not speedup > 0.0:
             raise ValueError(f"speedup must be > 0, got {speedup}")
         self.start_unix_s = start_unix_s
         self.speedup = speedup
-        self._t0 = time.monotonic()
+        self._source = time.monotonic if wall_t0 is None else time.time
+        self._t0 = time.monotonic() if wall_t0 is None else wall_t0
 
     def __call__(self) -> float:
-        return self.start_unix_s + self.speedup * (time.monotonic() - self._t0)
+        return self.start_unix_s + self.speedup * (self._source() - self._t0)
 
     def wall_delay(self, sim_s: float) -> float:
         """Wall-clock seconds that ``sim_s`` seconds on this clock take."""

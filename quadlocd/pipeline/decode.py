@@ -21,8 +21,6 @@ import math
 from collections import Counter
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from quadlocd.core.errors import DecodeError
 from quadlocd.core.events import (
     AttitudeEvent,
@@ -78,7 +76,7 @@ class RecordingDecoder:
         self._imu_type: str | None = None
         self._pending_timesync: dict[int, float] = {}
         self._last_source_t: dict[str, float] = {}
-        self._last_mag: tuple[float, float, float] | None = None
+        self._last_mag: tuple[float, ...] | None = None
         self._last_pressure: float | None = None
 
     def _own(self, msg: mavlink.MavMessage) -> bool:
@@ -144,14 +142,14 @@ class RecordingDecoder:
             pair = mavlink.highres_imu_to_events(msg, t)
         else:
             pair = mavlink.scaled_imu_to_events(msg, t)
-        if pair is None or not (np.all(np.isfinite(pair[0].omega_b)) and np.all(np.isfinite(pair[0].f_b))):
+        if pair is None or not all(map(math.isfinite, pair[0].omega_b.tolist() + pair[0].f_b.tolist())):
             self.counters.decode_errors[Source.IMU] += 1
             return []
         imu, mag = pair
         out: list[SensorEvent] = [imu]
         self.counters.events[Source.IMU] += 1
         if isinstance(mag, MagEvent):
-            key = (float(mag.m_b[0]), float(mag.m_b[1]), float(mag.m_b[2]))
+            key = tuple(mag.m_b.tolist())
             if key == self._last_mag:
                 # An identical reading is the FC re-sending its last compass sample, not a new one.
                 self.counters.duplicates[Source.MAG] += 1

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from typing import TextIO
 
+import numpy as np
+
 from quadlocd.core.outputs import NavSolution
 
 ESTIMATE_COLUMNS = (
@@ -12,6 +14,9 @@ ESTIMATE_COLUMNS = (
     "std_vn,std_ve,std_vd,std_yaw,mode,since_position_s,reset_counter"
 )
 """The leading columns are the contract; the rest are quadlocd's extensions (appended only)."""
+
+_STD_INDEX = np.array([0, 1, 2, 3, 4, 5, 8])
+"""Diagonal entries of P written as standard deviations: position, velocity, yaw."""
 
 
 class EstimateCsvWriter:
@@ -29,14 +34,14 @@ class EstimateCsvWriter:
         if sol.t < self._next_t:
             return
         self._next_t = sol.t + self.period if self.period else -math.inf
-        p, v = sol.p_n, sol.v_n
+        pn, pe, pd = sol.p_n.tolist()
+        vn, ve, vd = sol.v_n.tolist()
         roll, pitch, yaw = sol.euler
-        sp, sv = sol.std_p, sol.std_v
-        std_yaw = math.sqrt(float(sol.P[8, 8]))
+        s_n, s_e, s_d, s_vn, s_ve, s_vd, s_yaw = np.sqrt(sol.P.diagonal()[_STD_INDEX]).tolist()
         since = sol.since_position_s if math.isfinite(sol.since_position_s) else -1.0
         self.stream.write(
-            f"{sol.t:.6f},{p[0]:.5f},{p[1]:.5f},{p[2]:.5f},{v[0]:.5f},{v[1]:.5f},{v[2]:.5f},"
-            f"{roll:.6f},{pitch:.6f},{yaw:.6f},{sp[0]:.5f},{sp[1]:.5f},{sp[2]:.5f},{int(in_outage)},"
-            f"{sv[0]:.5f},{sv[1]:.5f},{sv[2]:.5f},{std_yaw:.6f},{sol.mode},{since:.3f},{sol.reset_counter}\n"
+            f"{sol.t:.6f},{pn:.5f},{pe:.5f},{pd:.5f},{vn:.5f},{ve:.5f},{vd:.5f},"
+            f"{roll:.6f},{pitch:.6f},{yaw:.6f},{s_n:.5f},{s_e:.5f},{s_d:.5f},{int(in_outage)},"
+            f"{s_vn:.5f},{s_ve:.5f},{s_vd:.5f},{s_yaw:.6f},{sol.mode},{since:.3f},{sol.reset_counter}\n"
         )
         self.rows += 1

@@ -67,6 +67,7 @@ _HEADING_MASK = 0x0FFF
 _QUAT_SCALE = 10000.0
 _SPEED_SUBCOMMAND = 1
 
+_PACKET_TYPES = frozenset((TYPE_STREAM, TYPE_REPLY))
 _HEADER = struct.Struct("<BBHB")
 _CRC = struct.Struct("<H")
 _POS_CM = struct.Struct("<IhhhBBH2x")
@@ -195,7 +196,7 @@ class RawDistances:
     @property
     def ranges(self) -> tuple[tuple[int, float], ...]:
         """``(beacon_address, distance in m)`` for the used slots."""
-        return tuple((a, d / 1000.0) for a, d in self.slots if a != 0)
+        return tuple([(a, d / 1000.0) for a, d in self.slots if a != 0])
 
     @property
     def t_source_s(self) -> float:
@@ -456,21 +457,20 @@ class DecoderStats:
 
 
 class MarvelmindDecoder:
-    """Byte-wise streaming decoder (the state is the length of the candidate frame buffered).
+    """Streaming decoder: finds each candidate frame's 0xFF with ``bytes.find`` and checks it whole.
 
     Header rules of protocols.md 1.2: byte 0 ``0xFF``, byte 1 ``0x47``/``0x4A``, a known code,
     a length allowed for that code, then CRC-16/MODBUS over the whole frame == 0 (the packet
-    type is not cross-checked against the code, as in MM-C and ArduPilot). Whenever a
-    candidate is rejected, the search restarts at the byte after its ``0xFF``, so a frame that
-    begins inside a rejected one is still found. Position frames with flag bit 0 set are
-    returned (``valid`` False) and counted in ``stats.invalid_fixes``.
+    type is not cross-checked against the code, as in MM-C and ArduPilot). A candidate is
+    rejected as soon as one of its bytes breaks a rule, and the search restarts at the byte after
+    its ``0xFF``, so a frame that begins inside a rejected one is still found. An incomplete
+    candidate whose bytes so far are valid is held until more data comes. Position frames with
+    flag bit 0 set are returned (``valid`` False) and counted in ``stats.invalid_fixes``.
     """
 
     def __init__(self) -> None:
         self.stats = DecoderStats()
-        self._buf = bytearray()
-        self._need = 0  # total frame length once the length byte is accepted
-        self._spec: _Spec | None = None
+        self._buf = b""  # an incomplete candidate frame, starting with 0xFF
         self._timestamp_ms = True  # latest regular position frame's flag bit 1
 
     @property
@@ -481,89 +481,63 @@ class MarvelmindDecoder:
     def feed(self, data: bytes) -> list[Frame]:
         """Consume ``data``; return every complete, length- and CRC-valid frame, in order."""
         frames: list[Frame] = []
-        # Sources still to scan, innermost last: the input, then bytes of rejected candidates.
-        sources: list[tuple[bytes, list[int]]] = [(bytes(data), [0])]
-        buf = self._buf
-        while sources:
-            src, cursor = sources[-1]
-            pos = cursor[0]
-            if pos >= len(src):
-                sources.pop()
+        work = self._buf + data if self._buf else bytes(data)
+        stats = self.stats
+        n = len(work)
+        pos = 0
+        while True:
+            i = work.find(DEST_BROADCAST, pos)
+            if i < 0:
+                stats.skipped_bytes += n - pos
+                self._buf = b""
+                return frames
+            stats.skipped_bytes += i - pos
+            pos = i + 1  # where the search goes on if this candidate is rejected
+            avail = n - i
+            if avail < 2:
+                break
+            if work[i + 1] not in _PACKET_TYPES:
+                stats.skipped_bytes += 1
                 continue
-            have = len(buf)
-            if have >= HEADER_LEN:  # payload and CRC: take as much as is available
-                take = min(self._need - have, len(src) - pos)
-                buf += src[pos : pos + take]
-                cursor[0] = pos + take
-                if len(buf) == self._need:
-                    self._complete(frames, sources)
+            if avail < 4:
+                break
+            code = work[i + 2] | work[i + 3] << 8
+            spec = _SPECS.get(code)
+            if spec is None:
+                stats.unknown_codes += 1
+                stats.skipped_bytes += 1
                 continue
-            byte = src[pos]
-            cursor[0] = pos + 1
-            if have == 0:
-                if byte == DEST_BROADCAST:
-                    buf.append(byte)
-                else:
-                    self.stats.skipped_bytes += 1
-            elif have == 1:
-                if byte in (TYPE_STREAM, TYPE_REPLY):
-                    buf.append(byte)
-                else:
-                    self._reject(sources, byte)
-            elif have == 2:
-                buf.append(byte)
-            elif have == 3:
-                self._spec = _SPECS.get(buf[2] | byte << 8)
-                if self._spec is not None:
-                    buf.append(byte)
-                else:
-                    self.stats.unknown_codes += 1
-                    self._reject(sources, byte)
-            else:
-                assert self._spec is not None
-                if self._spec.length_ok(byte):
-                    buf.append(byte)
-                    self._need = HEADER_LEN + byte + CRC_LEN
-                else:
-                    self.stats.length_errors += 1
-                    self._reject(sources, byte)
+            if avail < HEADER_LEN:
+                break
+            length = work[i + 4]
+            if not spec.length_ok(length):
+                stats.length_errors += 1
+                stats.skipped_bytes += 1
+                continue
+            end = i + HEADER_LEN + length + CRC_LEN
+            if end > n:
+                break
+            if _modbus(work[i:end]) != 0:
+                stats.crc_errors += 1
+                stats.skipped_bytes += 1
+                continue
+            try:
+                frame = spec.parse(code, work[i + HEADER_LEN : end - CRC_LEN], self._timestamp_ms)
+            except DecodeError:
+                stats.length_errors += 1
+                stats.skipped_bytes += 1
+                continue
+            stats.frames += 1
+            stats.frame_bytes += end - i
+            if isinstance(frame, HedgePosition):
+                if not frame.valid:
+                    stats.invalid_fixes += 1
+                if not _is_nt(frame.code):
+                    self._timestamp_ms = bool(frame.flags & FLAG_TIMESTAMP_MS)
+            frames.append(frame)
+            pos = end
+        self._buf = work[i:]
         return frames
-
-    def _reject(self, sources: list[tuple[bytes, list[int]]], last: int | None = None) -> None:
-        """Drop the candidate's 0xFF and queue the rest (plus ``last``) to be scanned again."""
-        rescan = bytes(self._buf[1:])
-        if last is not None:
-            rescan += bytes((last,))
-        self._buf.clear()
-        self.stats.skipped_bytes += 1
-        if rescan:
-            sources.append((rescan, [0]))
-
-    def _complete(self, frames: list[Frame], sources: list[tuple[bytes, list[int]]]) -> None:
-        """A candidate of full length is buffered: check its CRC and decode it."""
-        buf = self._buf
-        spec = self._spec
-        assert spec is not None
-        if crc16_modbus(bytes(buf)) != 0:
-            self.stats.crc_errors += 1
-            self._reject(sources)
-            return
-        code = buf[2] | buf[3] << 8
-        try:
-            frame = spec.parse(code, bytes(buf[HEADER_LEN:-CRC_LEN]), self._timestamp_ms)
-        except DecodeError:
-            self.stats.length_errors += 1
-            self._reject(sources)
-            return
-        self.stats.frames += 1
-        self.stats.frame_bytes += len(buf)
-        buf.clear()
-        if isinstance(frame, HedgePosition):
-            if not frame.valid:
-                self.stats.invalid_fixes += 1
-            if not _is_nt(frame.code):
-                self._timestamp_ms = bool(frame.flags & FLAG_TIMESTAMP_MS)
-        frames.append(frame)
 
 
 # --- encoder (simulator) --------------------------------------------------------------------

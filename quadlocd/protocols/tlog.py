@@ -61,6 +61,9 @@ _UNIX_MAX_USEC = 4_102_444_800_000_000  # 2100-01-01T00:00:00Z
 _WINDOW_USEC = 3 * 24 * 3600 * 1_000_000  # pymavlink's scan_timestamp window: 3 days
 _MARKERS = re.compile(b"[\xfd\xfe]")
 _CHUNK = 1 << 16
+_TIME = struct.Struct(">Q")
+_MAVLINK_MAP = mavlink2.mavlink_map
+_CRC_EXTRA = [bytes((k,)) for k in range(256)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -244,7 +247,7 @@ class TlogReader:
 
     def _reset(self) -> None:
         self.stats = TlogStats()
-        self._buf = bytearray()
+        self._buf = b""
         self._base = 0  # file offset of self._buf[0]
         self._eof = False
         self._last_t: int | None = None  # timestamp of the last accepted record
@@ -259,7 +262,7 @@ class TlogReader:
         """
         keep = pos - _MAX_RECORD - self._base
         if keep > self._chunk_size:
-            del self._buf[:keep]
+            self._buf = self._buf[keep:]
             self._base += keep
         start = pos - self._base
         assert self._file is not None
@@ -294,28 +297,41 @@ class TlogReader:
 
     def _classify(self, pos: int) -> tuple[_Kind, int, int]:
         """(kind, record length, timestamp) of a record candidate at file offset ``pos`` (not at the end)."""
-        avail = self._ensure(pos, _LOOKAHEAD)
-        i = pos - self._base
-        if not self._starts_record(i, avail, self._last_t):
-            return _Kind.NOT_A_RECORD, 0, 0
-        if avail < _TIME_LEN + 3:
-            return _Kind.INCOMPLETE, 0, 0
         buf = self._buf
-        (t_usec,) = struct.unpack_from(">Q", buf, i)
+        i = pos - self._base
+        avail = len(buf) - i
+        if avail < _LOOKAHEAD:
+            avail = self._ensure(pos, _LOOKAHEAD)
+            buf = self._buf
+            i = pos - self._base
+        if avail < _TIME_LEN + 3:
+            # Too short for a header: what there is may still start a (truncated) record.
+            return (_Kind.INCOMPLETE if self._starts_record(i, avail, self._last_t) else _Kind.NOT_A_RECORD), 0, 0
+        # A whole header is there: _starts_record's checks written out, then the CRC.
+        (t_usec,) = _TIME.unpack_from(buf, i)
+        ref = self._last_t
+        if not (t_usec < _UNIX_MAX_USEC if ref is None else ref - _WINDOW_USEC <= t_usec <= ref + _WINDOW_USEC):
+            return _Kind.NOT_A_RECORD, 0, 0
         p = i + _TIME_LEN
-        total = _TIME_LEN + (_packet_length(buf, p) or 0)
+        magic = buf[p]
+        if magic == MAGIC_V2:
+            flags = buf[p + 2]
+            if flags & ~_IFLAG_SIGNED:
+                return _Kind.NOT_A_RECORD, 0, 0
+            body_end = p + _HEADER_V2 + buf[p + 1]
+            total = body_end + _CRC_LEN + (_SIGNATURE_LEN if flags else 0) - i
+        elif magic == MAGIC_V1:
+            body_end = p + _HEADER_V1 + buf[p + 1]
+            total = body_end + _CRC_LEN - i
+        else:
+            return _Kind.NOT_A_RECORD, 0, 0
         if avail < total:
             return _Kind.INCOMPLETE, total, t_usec
-        if buf[p] == MAGIC_V1:
-            msg_id = buf[p + 5]
-            body_end = p + _HEADER_V1 + buf[p + 1]
-        else:
-            msg_id = buf[p + 7] | buf[p + 8] << 8 | buf[p + 9] << 16
-            body_end = p + _HEADER_V2 + buf[p + 1]
-        msg_type = mavlink2.mavlink_map.get(msg_id)
+        msg_id = buf[p + 7] | buf[p + 8] << 8 | buf[p + 9] << 16 if magic == MAGIC_V2 else buf[p + 5]
+        msg_type = _MAVLINK_MAP.get(msg_id)
         if msg_type is None:
             return _Kind.UNKNOWN_ID, total, t_usec
-        crc = crc16_mcrf4xx(bytes(buf[p + 1 : body_end]) + bytes((msg_type.crc_extra,)))
+        crc = crc16_mcrf4xx(_CRC_EXTRA[msg_type.crc_extra], crc16_mcrf4xx(buf[p + 1 : body_end]))
         if crc != buf[body_end] | buf[body_end + 1] << 8:
             return _Kind.BAD_CRC, total, t_usec
         return _Kind.OK, total, t_usec
@@ -385,15 +401,50 @@ class TlogReader:
 
     def _record(self, pos: int, total: int, t_usec: int, decode: bool) -> TlogRecord:
         i = pos - self._base
-        packet = bytes(self._buf[i + _TIME_LEN : i + total])
-        if decode and packet_header(packet)[0] not in self._raw_ids:
-            return TlogRecord(t_usec, self._mav.decode(bytearray(packet)), packet)
+        packet = self._buf[i + _TIME_LEN : i + total]
+        if decode:
+            msg_id = packet_header(packet)[0]
+            if msg_id not in self._raw_ids:
+                plain = _plain_type(msg_id)
+                if plain is not None and (packet[0] == MAGIC_V1 or packet[2] == 0):
+                    return TlogRecord(t_usec, _decode_plain(packet, msg_id, plain), packet)
+                return TlogRecord(t_usec, self._mav.decode(bytearray(packet)), packet)
         return TlogRecord(t_usec, None, packet)
 
     def _records(self) -> Iterator[TlogRecord]:
         stats = self.stats
         pos = 0
-        while self._ensure(pos, 1) > 0:
+        raw_ids = self._raw_ids
+        while True:
+            # Fast path, the common case: right after an accepted record, a whole record is buffered and it
+            # is an unsigned MAVLink 2 packet with a plausible time, a good CRC and an id left raw or of a
+            # plain type (what _classify and _record would conclude, checked inline). Anything else takes
+            # the general path.
+            buf = self._buf
+            i = pos - self._base
+            ref = self._last_t
+            if len(buf) - i >= _LOOKAHEAD and ref is not None:
+                p = i + _TIME_LEN
+                (t_usec,) = _TIME.unpack_from(buf, i)
+                if buf[p] == MAGIC_V2 and buf[p + 2] == 0 and ref - _WINDOW_USEC <= t_usec <= ref + _WINDOW_USEC:
+                    msg_id = buf[p + 7] | buf[p + 8] << 8 | buf[p + 9] << 16
+                    msg_type = _MAVLINK_MAP.get(msg_id)
+                    raw = msg_id in raw_ids
+                    plain = None if raw or msg_type is None else _plain_type(msg_id)
+                    body_end = p + _HEADER_V2 + buf[p + 1]
+                    if (raw or plain is not None) and msg_type is not None and crc16_mcrf4xx(
+                            _CRC_EXTRA[msg_type.crc_extra], crc16_mcrf4xx(buf[p + 1 : body_end])
+                    ) == buf[body_end] | buf[body_end + 1] << 8:
+                        end = body_end + _CRC_LEN
+                        packet = buf[p:end]
+                        msg = None if plain is None else _decode_plain(packet, msg_id, plain)
+                        stats.records += 1
+                        self._last_t = t_usec
+                        pos += end - i
+                        yield TlogRecord(t_usec, msg, packet)
+                        continue
+            if self._ensure(pos, 1) <= 0:
+                return
             kind, total, t_usec = self._classify(pos)
             if kind is _Kind.OK:
                 try:
@@ -428,6 +479,58 @@ class TlogReader:
                 return
             stats.skipped_bytes += found - pos
             pos = found
+
+
+@dataclass(frozen=True, slots=True)
+class _PlainType:
+    """A message type without array or string fields: decoded by :func:`_decode_plain`."""
+
+    cls: type[MavMessage]
+    unpacker: struct.Struct
+    order: tuple[int, ...] | None
+    """Wire position of each constructor argument (None: the same order)."""
+
+
+_PLAIN_TYPES: dict[int, _PlainType | None] = {}
+
+
+def _plain_type(msg_id: int) -> _PlainType | None:
+    """The :class:`_PlainType` of a known message id, or None if the type has arrays or strings."""
+    try:
+        return _PLAIN_TYPES[msg_id]
+    except KeyError:
+        pass
+    cls = _MAVLINK_MAP[msg_id]
+    plain = None
+    if sum(cls.lengths) == len(cls.lengths) and not any(c in cls.unpacker.format for c in "sc"):
+        order = tuple(cls.orders)
+        plain = _PlainType(cls, cls.unpacker, None if order == tuple(range(len(order))) else order)
+    _PLAIN_TYPES[msg_id] = plain
+    return plain
+
+
+def _decode_plain(packet: bytes, msg_id: int, plain: _PlainType) -> MavMessage:
+    """What ``MAVLink.decode`` returns for a CRC-checked, unsigned packet of a plain type (same attributes)."""
+    v2 = packet[0] == MAGIC_V2
+    start = _HEADER_V2 if v2 else _HEADER_V1
+    length = packet[1]
+    unpacker = plain.unpacker
+    if length >= unpacker.size:
+        fields = unpacker.unpack_from(packet, start)
+    else:  # MAVLink 2 truncates trailing zero bytes of the payload
+        fields = unpacker.unpack(packet[start : start + length] + bytes(unpacker.size - length))
+    msg = plain.cls(*fields) if plain.order is None else plain.cls(*[fields[k] for k in plain.order])
+    msgbuf = bytearray(packet)
+    end = start + length
+    msg._signed = False
+    msg._msgbuf = msgbuf
+    msg._payload = msgbuf[6:-_CRC_LEN]  # as pymavlink sets it (from byte 6 for v1 and v2 alike)
+    msg._crc = packet[end] | packet[end + 1] << 8
+    if v2:
+        msg._header = mavlink2.MAVLink_header(msg_id, packet[2], packet[3], length, packet[4], packet[5], packet[6])
+    else:
+        msg._header = mavlink2.MAVLink_header(msg_id, 0, 0, length, packet[2], packet[3], packet[4])
+    return msg
 
 
 def read_tlog(path: str | os.PathLike[str]) -> Iterator[TlogRecord]:
@@ -477,15 +580,21 @@ def untunnel_packet(packet: bytes) -> tuple[int, bytes] | None:
     MAVLink 2 drops trailing zero bytes of the payload, so the fields are read from the payload
     padded back with zeros. Raises :class:`DecodeError` when payload_length exceeds 128.
     """
-    if packet[0] != MAGIC_V2 or packet_header(packet)[0] != TUNNEL_ID:
+    if packet[0] != MAGIC_V2 or packet[7] | packet[8] << 8 | packet[9] << 16 != TUNNEL_ID:
         return None
-    body = packet[_HEADER_V2 : _HEADER_V2 + packet[1]]
-    body = body + bytes(_TUNNEL_FIELDS.size + TUNNEL_MAX_PAYLOAD - len(body))
-    payload_type, _, _, length = _TUNNEL_FIELDS.unpack_from(body)
+    body_end = _HEADER_V2 + packet[1]
+    if body_end - _HEADER_V2 >= _TUNNEL_FIELDS.size:
+        payload_type, _, _, length = _TUNNEL_FIELDS.unpack_from(packet, _HEADER_V2)
+    else:
+        head = packet[_HEADER_V2:body_end]
+        payload_type, _, _, length = _TUNNEL_FIELDS.unpack(head + bytes(_TUNNEL_FIELDS.size - len(head)))
     if length > TUNNEL_MAX_PAYLOAD:
         raise DecodeError(f"TUNNEL payload_length {length} exceeds {TUNNEL_MAX_PAYLOAD}")
-    start = _TUNNEL_FIELDS.size
-    return payload_type, bytes(body[start : start + length])
+    start = _HEADER_V2 + _TUNNEL_FIELDS.size
+    data = bytes(packet[start : min(start + length, body_end)])
+    if len(data) < length:  # trailing zeros truncated by MAVLink 2
+        data += bytes(length - len(data))
+    return payload_type, data
 
 
 def untunnel(msg: MavMessage) -> tuple[int, bytes] | None:

@@ -68,13 +68,14 @@ class Harness:
     """The simulated vehicle around a daemon (module docstring); ``flight``: an already simulated flight
     of ``scenario`` and ``seed`` (saves simulating it again); ``wall_clock``: the flight starts at the
     computer's UNIX time when :meth:`run` starts (for a daemon in another process, on ``time.time()``;
-    use ``speedup`` 1)."""
+    use ``speedup`` 1); ``wall_t0``: the UNIX wall time at which the flight starts (the harness clock
+    counts on ``time.time()``, to be shared with a daemon in another process)."""
 
     def __init__(self, scenario: Scenario | str, seed: int, workdir: Path, *, speedup: float = 4.0,
                  duration_s: float | None = None, faults: HarnessFaults | None = None,
                  signing_key: bytes | None = None, flow: bool = True, port: int | None = None,
                  flow_calibration: tuple[float, float] | None = None, flight: Flight | None = None,
-                 wall_clock: bool = False) -> None:
+                 wall_clock: bool = False, wall_t0: float | None = None) -> None:
         self.scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
         self.seed = seed
         self.workdir = workdir
@@ -84,6 +85,7 @@ class Harness:
         self.flow = flow
         self.flow_calibration = flow_calibration
         self.wall_clock = wall_clock
+        self.wall_t0 = wall_t0
         self.port = free_udp_port() if port is None else port
         self.flight: Flight = simulate_flight(self.scenario, seed) if flight is None else flight
         end = float(self.flight.truth.t[-1])
@@ -123,7 +125,7 @@ class Harness:
             timing = self.scenario.timing.model_copy(update={"start_unix_s": time.time()})
             self.scenario = self.scenario.model_copy(update={"timing": timing})
             self.flight = dataclasses.replace(self.flight, scenario=self.scenario)
-        self.clock = ScaledClock(self.start_unix_s, self.speedup)
+        self.clock = ScaledClock(self.start_unix_s, self.speedup, self.wall_t0)
         previous = clock.install(self.clock)
         flight = self.flight
         rng = np.random.default_rng(np.random.SeedSequence(self.seed).spawn(4)[3])

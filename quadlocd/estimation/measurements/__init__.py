@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from quadlocd.estimation.state import Array
 
@@ -24,7 +25,7 @@ class Measurement:
     H: Array
     R: Array
 
-    def select(self, rows: Sequence[int]) -> Measurement:
+    def select(self, rows: Sequence[int] | NDArray[np.intp]) -> Measurement:
         """The measurement restricted to components ``rows`` (e.g. ``[0]``: forward velocity only)."""
         idx = np.asarray(rows, dtype=np.intp)
-        return Measurement(self.z[idx], self.H[idx], self.R[np.ix_(idx, idx)])
+        return Measurement(self.z[idx], self.H[idx], self.R[idx[:, None], idx])
