@@ -465,7 +465,33 @@ def load_config(path: str | os.PathLike[str]) -> Config:
         raise ConfigError(f"{source}: not valid TOML: {exc}") from None
     except ValueError:  # tomllib lets int()'s digit limit (sys.get_int_max_str_digits) through
         raise ConfigError(f"{source}: not valid TOML: an integer with too many digits") from None
+    except RecursionError:  # tomllib parses nested arrays and inline tables recursively
+        raise ConfigError(f"{source}: not valid TOML: {_deep_nesting(text)}: arrays or tables nested too "
+                          f"deeply") from None
     return config_from_dict(data, source)
+
+
+_MAX_SHOWN_DEPTH = 64
+"""Nesting depth of arrays/inline tables reported as 'too deep' when tomllib gives up."""
+
+
+def _deep_nesting(text: str) -> str:
+    """Where the nesting first gets deep: ``line N (key = ...)``; strings are skipped roughly."""
+    depth, quote = 0, ""
+    for number, line in enumerate(text.splitlines(), start=1):
+        for char in line:
+            if quote:
+                quote = "" if char == quote else quote
+            elif char in "\"'":
+                quote = char
+            elif char in "[{":
+                depth += 1
+                if depth > _MAX_SHOWN_DEPTH:
+                    key = line.split("=", 1)[0].strip() if "=" in line else ""
+                    return f"line {number}" + (f" ({key} = ...)" if key else "")
+            elif char in "]}":
+                depth -= 1
+    return "somewhere"
 
 
 def config_from_dict(data: Mapping[str, object], source: str = "<dict>") -> Config:
@@ -473,7 +499,13 @@ def config_from_dict(data: Mapping[str, object], source: str = "<dict>") -> Conf
     try:
         return Config.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(_message(source, data, exc.errors(include_url=False))) from None
+        try:
+            message = _message(source, data, exc.errors(include_url=False))
+        except RecursionError:
+            message = f"{source}: a value nested too deeply to describe"
+        raise ConfigError(message) from None
+    except RecursionError:
+        raise ConfigError(f"{source}: values nested too deeply") from None
 
 
 _MAX_REPR = 60
@@ -569,7 +601,7 @@ def _found(value: object) -> str:
     """The offending value for a message: its repr, truncated, and its TOML type."""
     try:
         text = repr(value)
-    except ValueError:  # an integer with more digits than sys.get_int_max_str_digits()
+    except (ValueError, RecursionError):  # too many digits (sys.get_int_max_str_digits()), too deep
         text = f"<{type(value).__name__}>"
     if len(text) > _MAX_REPR:
         text = text[: _MAX_REPR - 3] + "..."

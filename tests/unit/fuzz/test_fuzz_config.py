@@ -89,12 +89,9 @@ def test_any_file_gives_a_config_or_one_config_error(tmp_path_factory: pytest.Te
     _check(lambda: load_config(path), str(path))
 
 
-# --- the bug the fuzz found (strict xfail: the marker must go with the fix) -----------------------
+# --- the bug the fuzz found: deep nesting used to escape as RecursionError ---------------------
 
 
-@pytest.mark.xfail(strict=True, raises=RecursionError,
-                   reason="BUG config.py: deep nesting escapes as RecursionError (tomllib in load_config, "
-                   "repr() in _found for config_from_dict) instead of a ConfigError")
 @pytest.mark.parametrize("via", ["load_config", "config_from_dict"])
 def test_deeply_nested_value_is_a_config_error(tmp_path: Path, via: str) -> None:
     depth = 2000  # a 4 kB file
