@@ -34,24 +34,29 @@ def test_sigterm_mid_flight_shuts_down_cleanly_within_a_second(tmp_path: Path, d
         proc = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "quadlocd", "run", "--config", str(config_file),
             stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
-        assert proc.stderr is not None
-        head = b""
-        while b'"starting"' not in head:  # logged once the recording is open, just before the link opens
-            line = await asyncio.wait_for(proc.stderr.readline(), 30.0)
-            assert line, head
-            head += line
-        await asyncio.sleep(0.5)
-        flight = asyncio.get_running_loop().create_task(h.run())
-        await asyncio.sleep(12.0)  # aligned and feeding the FC by now
-        proc.send_signal(signal.SIGTERM)
-        t_term = time.time()
-        started = time.monotonic()
-        err = head + await asyncio.wait_for(proc.stderr.read(), 10.0)
-        rc = await asyncio.wait_for(proc.wait(), 10.0)
-        took = time.monotonic() - started
-        flight.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await flight
+        try:
+            assert proc.stderr is not None
+            head = b""
+            while b'"starting"' not in head:  # logged once the recording is open, just before the link opens
+                line = await asyncio.wait_for(proc.stderr.readline(), 30.0)
+                assert line, head
+                head += line
+            await asyncio.sleep(0.5)
+            flight = asyncio.get_running_loop().create_task(h.run())
+            await asyncio.sleep(12.0)  # aligned and feeding the FC by now
+            proc.send_signal(signal.SIGTERM)
+            t_term = time.time()
+            started = time.monotonic()
+            err = head + await asyncio.wait_for(proc.stderr.read(), 10.0)
+            rc = await asyncio.wait_for(proc.wait(), 10.0)
+            took = time.monotonic() - started
+            flight.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await flight
+        finally:
+            if proc.returncode is None:  # a failed assertion must not leave a daemon behind
+                proc.kill()
+                await proc.wait()
         return rc, took, t_term, err
 
     rc, took, t_term, err = asyncio.run(main())
