@@ -75,6 +75,7 @@ def estimator_params(cfg: Config, strategy: str | None = None) -> EstimatorParam
         position_sigma_m=est.position_sigma_m,
         gate_probability=est.gate_probability,
         dead_reckoning_timeout_s=est.dead_reckoning_timeout_s,
+        dead_reckoning_velocity_error_mps=est.dead_reckoning_velocity_error_mps,
         zupt=est.zupt,
     )
 

@@ -412,6 +412,10 @@ class EstimatorConfig(Section):
     """Correlation time of both bias processes, seconds."""
     dead_reckoning_timeout_s: Positive = 1.0
     """Without a fused position for this long the mode becomes dead reckoning, seconds."""
+    dead_reckoning_velocity_error_mps: NonNegative = 0.08
+    """Unmodelled, slowly varying velocity-aiding error per horizontal axis (air drafts, flow calibration
+    residual, heading error), m/s: while dead reckoning the horizontal position variance grows by
+    its square times the squared time since the last fix (the covariance stays honest); 0: off."""
     output_hz: NonNegative = 0.0
     """Rate of estimate rows in replay, Hz; 0: one per IMU sample."""
 

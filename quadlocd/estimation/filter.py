@@ -44,7 +44,9 @@ from __future__ import annotations
 
 import math
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -100,34 +102,41 @@ class FusionCounters:
 
 
 class _StillDetector:
-    """Stillness from the spread of the last ``window_s`` of IMU samples (running sums: O(1) a sample)."""
+    """Stillness from the spread of the last ``window_s`` of IMU samples (running sums: O(1) a sample).
+
+    The sums are of ``d = [omega_b, f_b] - reference`` (rad/s, m/s^2; the reference is the first
+    sample, which keeps the variance exact) and of ``d^2``, per axis, in floats.
+    """
 
     def __init__(self, window_s: float, accel_std: float, gyro_std: float) -> None:
         self.window_s = window_s
         self.accel_var = accel_std**2
         self.gyro_var = gyro_std**2
-        self.samples: deque[tuple[float, Array]] = deque()
-        """(t, [d, d^2]) per sample in the window: d = [omega_b, f_b] minus the reference (12,)."""
-        self._sums = np.zeros(12)  # sums of d (6) and of d^2 (6)
-        self._ref: Array | None = None
+        self.samples: deque[tuple[float, tuple[float, ...]]] = deque()
+        """(t, d and d^2 (12,)) per sample in the window."""
+        self._sums = [0.0] * 12
+        self._ref: list[float] | None = None
         self.still_since: float | None = None
 
     def update(self, t: float, omega_b: Array, f_b: Array) -> bool:
-        x = np.concatenate((omega_b, f_b))
-        if self._ref is None:
-            self._ref = x  # sums are taken about a reference to keep the variance exact
-        d = x - self._ref
-        dd = np.concatenate((d, d * d))
+        x = omega_b.tolist() + f_b.tolist()
+        ref = self._ref
+        if ref is None:
+            ref = self._ref = x
+        d0, d1, d2 = x[0] - ref[0], x[1] - ref[1], x[2] - ref[2]
+        d3, d4, d5 = x[3] - ref[3], x[4] - ref[4], x[5] - ref[5]
+        dd = (d0, d1, d2, d3, d4, d5, d0 * d0, d1 * d1, d2 * d2, d3 * d3, d4 * d4, d5 * d5)
         s = self.samples
         s.append((t, dd))
-        sums = self._sums
-        sums += dd
+        sums = [a + b for a, b in zip(self._sums, dd, strict=True)]
         while s and s[0][0] < t - self.window_s:
-            sums -= s.popleft()[1]
+            old = s.popleft()[1]
+            sums = [a - b for a, b in zip(sums, old, strict=True)]
+        self._sums = sums
         still = False
         n = len(s)
         if n >= 5 and t - s[0][0] >= 0.8 * self.window_s:
-            m0, m1, m2, m3, m4, m5, q0, q1, q2, q3, q4, q5 = sums.tolist()
+            m0, m1, m2, m3, m4, m5, q0, q1, q2, q3, q4, q5 = sums
             m0, m1, m2, m3, m4, m5 = m0 / n, m1 / n, m2 / n, m3 / n, m4 / n, m5 / n
             av, gv = self.accel_var, self.gyro_var
             # var = E[d^2] - E[d]^2 per axis; a NaN variance is not still.
@@ -142,8 +151,9 @@ class _StillDetector:
     def means(self) -> tuple[Array, Array]:
         """Mean gyro rate and specific force over the window."""
         assert self._ref is not None
-        mean = self._ref + self._sums[:6] / max(1, len(self.samples))
-        return mean[:3], mean[3:]
+        n = max(1, len(self.samples))
+        mean = [r + m / n for r, m in zip(self._ref, self._sums[:6], strict=True)]
+        return np.array(mean[:3]), np.array(mean[3:])
 
 
 class Estimator:
@@ -173,6 +183,12 @@ class Estimator:
         self._baro_rate = _RateEstimator()
         self._alpha: float | None = None
         self._seen_marvelmind = False
+        self._handlers: dict[type, Callable[[Any], list[Output]]] = {
+            ImuEvent: self._imu, BeaconPositionsEvent: self._beacon_positions, BaroEvent: self._baro,
+            AttitudeEvent: self._attitude, MagEvent: self._mag, FlowEvent: self._flow, RangesEvent: self._ranges,
+            HedgePositionEvent: self._hedge,
+        }
+        """Handler of each event type (``handle`` dispatches on the type)."""
         self._reset_runtime()
 
     # ------------------------------------------------------------------ state and lifecycle
@@ -225,27 +241,26 @@ class Estimator:
             self.reset_counter += 1
 
     def _dispatch(self, event: SensorEvent) -> list[Output]:
-        if isinstance(event, ImuEvent):
-            return self._imu(event)
-        if isinstance(event, BeaconPositionsEvent):
-            for address, p_m in event.beacons.items():
-                self._beacons[address] = map_to_ned(p_m, self.p.map_yaw_deg, self.p.map_origin_ned_m)
-            self._beacon_rows.clear()
-            return []
-        if isinstance(event, BaroEvent):
-            return self._baro(event)
-        if isinstance(event, AttitudeEvent):
-            self._attitude_yaw = event.yaw
-            return []
-        if isinstance(event, MagEvent):
-            return self._mag(event)
-        if isinstance(event, FlowEvent):
-            if self.p.flow_enabled and math.isfinite(event.flow_slm):
-                self._flow_bucket.append((event.t, event.flow_slm * self.p.mps_per_slm))
-            return []
-        if isinstance(event, RangesEvent):
-            return self._ranges(event)
-        return self._hedge(event)
+        handler = self._handlers.get(type(event))
+        if handler is None:  # a subclass of an event type
+            handler = next((h for cls, h in self._handlers.items() if isinstance(event, cls)),
+                           self._handlers[HedgePositionEvent])
+        return handler(event)
+
+    def _beacon_positions(self, ev: BeaconPositionsEvent) -> list[Output]:
+        for address, p_m in ev.beacons.items():
+            self._beacons[address] = map_to_ned(p_m, self.p.map_yaw_deg, self.p.map_origin_ned_m)
+        self._beacon_rows.clear()
+        return []
+
+    def _attitude(self, ev: AttitudeEvent) -> list[Output]:
+        self._attitude_yaw = ev.yaw
+        return []
+
+    def _flow(self, ev: FlowEvent) -> list[Output]:
+        if self.p.flow_enabled and math.isfinite(ev.flow_slm):
+            self._flow_bucket.append((ev.t, ev.flow_slm * self.p.mps_per_slm))
+        return []
 
     # ------------------------------------------------------------------ alignment
     def _try_align(self, t: float) -> bool:
@@ -367,6 +382,8 @@ class Estimator:
             extra = (self.p.gyro_scale_uncertainty * rate) ** 2 * self.p.rate_error_tau_s
         # The covariance step linearises about the state at the start of the step: before the strapdown.
         self.P = self._cov.step(self.P, self.state, f_b, dt, extra)
+        if self.mode is Mode.DEAD_RECKONING:
+            self._grow_dead_reckoning(self.t, t)
         propagate(self.state, omega_b, f_b, dt, self.p.ins, prev=self._last_imu)
         self._last_imu = (omega_b, f_b)
         self.t = t
@@ -383,17 +400,37 @@ class Estimator:
         return True
 
     def _check_health(self, t: float) -> None:
-        d = self.P.diagonal()
+        d = self.P.diagonal().tolist()
         px, py, pz = self.state.p_n.tolist()
-        # min and max propagate NaN: this is "every variance finite and positive".
-        if not (d.min() > 0.0 and d.max() < math.inf) \
+        # Every variance finite and positive: min and max are exact unless a NaN is there, which the sum shows.
+        if not (min(d) > 0.0 and max(d) < math.inf) or math.isnan(sum(d)) \
                 or not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
             raise EstimatorDivergenceError("covariance or state not finite")
         if self.p.strategy.position_updates and self.mode is Mode.AIDED \
                 and t - self._last_position_t > self.p.dead_reckoning_timeout_s:
             self.mode = Mode.DEAD_RECKONING
-        if max(d[:3].tolist()) > 1e6:
+            self._grow_dead_reckoning(self._last_position_t, t)
+        if max(d[0], d[1], d[2]) > 1e6:
             raise EstimatorDivergenceError("position uncertainty beyond 1 km")
+
+    def _grow_dead_reckoning(self, t_from: float, t_to: float) -> None:
+        """Horizontal position variance of the velocity-aiding errors the filter does not model.
+
+        Flow and NHC errors are not white: an air draft, the flow calibration's residual, a heading
+        error carry a velocity error that holds for many seconds, while the updates treat it as
+        noise and shrink the velocity variance. As a consider state, an unestimated constant
+        velocity error of sigma ``dead_reckoning_velocity_error_mps`` per horizontal axis since the
+        last position fix adds ``sigma^2 (t - t_fix)^2`` to the north and east variances; the
+        estimate itself is untouched (no position update in dead reckoning uses them).
+        """
+        t0 = self._last_position_t
+        sigma = self.p.dead_reckoning_velocity_error_mps
+        if not math.isfinite(t0) or sigma <= 0.0:
+            return
+        grow = sigma * sigma * ((t_to - t0) ** 2 - (max(t_from, t0) - t0) ** 2)
+        if grow > 0.0:
+            self.P[0, 0] += grow
+            self.P[1, 1] += grow
 
     def _solution(self) -> NavSolution:
         assert self.t is not None
@@ -591,13 +628,15 @@ class Estimator:
 
     def _ranges(self, ev: RangesEvent) -> list[Output]:
         self._seen_marvelmind = True
-        known = [(a, d) for a, d in ev.ranges if a in self._beacons and math.isfinite(d) and d > 0.0]
         mlat = None
         # Our own fix is needed to initialise, for multilateration updates, and as the candidate for a
         # re-initialisation while updates are being rejected; otherwise it is not computed (it is costly).
         returning = self.initialised and ev.t - self._last_position_t > self.p.reacquire_after_s
         wanted = (not self.initialised or self.p.position_source is PositionSource.MULTILATERATION
                   or self._first_rejection_t is not None or self._reject_share > 0.2 or returning)
+        if not wanted and (not self.p.strategy.position_updates or ev.t < self._next_position_t):
+            return []  # neither a fix nor an update is due
+        known = [(a, d) for a, d in ev.ranges if a in self._beacons and math.isfinite(d) and d > 0.0]
         if len(known) >= _MIN_RANGES and wanted:
             guess = None if self._last_fix is None else self._last_fix[1]
             mlat = multilaterate([d for _, d in known], self._beacon_matrix(known), guess)
@@ -662,8 +701,9 @@ class Estimator:
         most every ``inflate_period_s``, so that the measurements can pull it back.
         """
         n = max(1, len(status.innovation))
+        gate = self._component_gate(status.kind)
         rejected = sum(1 for nu, s in zip(status.innovation, status.variance, strict=True)
-                       if abs(nu) > self._component_gate(status.kind) * math.sqrt(s))
+                       if abs(nu) > gate * math.sqrt(s))
         self._reject_share += 0.2 * (rejected / n - self._reject_share)
         # Widen only when the ranges agree among themselves (an over-determined fix with small residuals)
         # but not with the filter, some predicting too long and some too short: NLoS and multipath

@@ -9,6 +9,10 @@ caller gates on: ``S = H P H^T + R``, the normalised innovations ``z_i / sqrt(S_
 eq. 28) and the NIS ``z^T S^-1 z``. ``S`` is factored by Cholesky (LAPACK potrf/potrs/trtrs:
 what ``scipy.linalg.cho_factor``/``solve_triangular`` wrap, without their per-call checks); it
 is never inverted. The inputs are not modified.
+
+:func:`update_sequential` is what the estimator fuses with: per-component gated scalar updates
+(rank-two, exactly symmetric Joseph steps), done as one batch update when that is cheaper and
+every component passes its gate.
 """
 
 from __future__ import annotations
@@ -98,7 +102,7 @@ def update_scalar(P: Array, z: float, h_row: Array, r: float, dx_prior: Array | 
                         np.array([nu / math.sqrt(s)]), nis)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class SequentialResult:
     """Outcome of :func:`update_sequential` (m components, n states)."""
 
@@ -116,14 +120,28 @@ class SequentialResult:
     """Number of accepted components."""
 
 
+_BATCH_FROM = 3
+"""From this many components one batch update is cheaper than the scalar steps (numpy's per-call cost)."""
+
+
 def update_sequential(P: Array, z: Array, H: Array, r: Array, gates: Sequence[float]) -> SequentialResult:
     """Scalar updates with the components of ``z`` (m,) in order, rows of ``H`` (m, n), variances ``r`` (m,).
 
     Component i is refused (skipped) when its normalised innovation, given the components
     accepted before it, exceeds ``gates[i]``; each accepted one is a :func:`update_scalar` step.
-    ``P`` is not modified. Raises :class:`EstimatorDivergenceError` for a
-    non-positive innovation variance or a NaN innovation.
+    ``P`` must be exactly symmetric (the result then is); it is not modified. Raises
+    :class:`EstimatorDivergenceError` for a non-positive innovation variance or a NaN innovation.
+
+    With diagonal ``R`` the scalar steps equal one batch update, and their innovations and
+    variances are the batch problem's whitened ones: with ``S = H P H^T + R = L L^T``,
+    ``w = L^-1 z`` holds the normalised innovations ``innovation_i / sqrt(variance_i)`` and
+    ``L_ii^2`` the variances. From :data:`_BATCH_FROM` components on, that batch update is done
+    first and kept when every component passes its gate; otherwise the scalar steps are run.
     """
+    if len(z) >= _BATCH_FROM:
+        batch = _batch_if_all_pass(P, z, H, r, gates)
+        if batch is not None:
+            return batch
     dx = np.zeros(P.shape[0])
     innovations: list[float] = []
     variances: list[float] = []
@@ -147,7 +165,36 @@ def update_sequential(P: Array, z: Array, H: Array, r: Array, gates: Sequence[fl
         dx += nu * k
         P = _joseph_rank_one(P, u, s, k)
         fused += 1
-    return SequentialResult(dx, _symmetric(P) if fused else P, innovations, variances, ratios, fused)
+    return SequentialResult(dx, P, innovations, variances, ratios, fused)
+
+
+def _batch_if_all_pass(P: Array, z: Array, H: Array, r: Array, gates: Sequence[float]) -> SequentialResult | None:
+    """:func:`update_sequential` as one Joseph-form batch update, or None if a gate refuses a component
+    (or ``S`` is not positive definite, or an innovation is NaN: the scalar steps then decide)."""
+    HP = H.dot(P)
+    S = HP.dot(H.T)
+    S.flat[:: len(z) + 1] += r
+    L, info = lapack.dpotrf(S, lower=1)
+    if info != 0:
+        return None
+    w, info = lapack.dtrtrs(L, z, lower=1)
+    if info != 0:
+        return None
+    sd = L.diagonal().tolist()
+    ratios = [abs(w_i) / gate for w_i, gate in zip(w.tolist(), gates, strict=True)]
+    if not all(ratio <= 1.0 for ratio in ratios):
+        return None
+    Kt, info = lapack.dpotrs(L, HP, lower=1)  # K^T = S^-1 H P
+    if info != 0:
+        return None
+    K = Kt.T
+    # Joseph form expanded, P - K H P - (K H P)^T + K S K^T, with K S K^T = (K L)(K L)^T: both corrections
+    # are exactly symmetric (G.dot(G.T) is a BLAS syrk), so a symmetric P stays exactly symmetric.
+    KHP = K.dot(HP)
+    G = K.dot(L)  # L from dpotrf is lower triangular (its upper part zeroed)
+    P_new = P - (KHP + KHP.T) + G.dot(G.T)
+    return SequentialResult(K.dot(z), P_new, [w_i * d for w_i, d in zip(w.tolist(), sd, strict=True)],
+                            [d * d for d in sd], ratios, len(z))
 
 
 def _symmetric(P: Array) -> Array:

@@ -127,6 +127,7 @@ class EstimatorParams:
     position_sigma_m: float = 0.05
     gate_probability: float = 0.999
     dead_reckoning_timeout_s: float = 1.0
+    dead_reckoning_velocity_error_mps: float = 0.08
     reinit_after_rejections_s: float = 5.0
     reacquire_after_s: float = 2.0
     inflate_period_s: float = 0.5

@@ -25,6 +25,12 @@ orthogonal, ``G Qc G^T`` is diagonal and independent of attitude: :func:`noise_d
 Discretisation over a step dt: ``Phi = I + F dt + (F dt)^2 / 2`` (the second-order term keeps
 the position-attitude coupling ``[f_n x] dt^2 / 2`` that a first-order Phi drops) and the
 trapezoidal ``Q_d = (Phi G Qc G^T Phi^T + G Qc G^T) dt / 2``.
+
+The estimator runs this step at every IMU sample through :class:`CovariancePropagator`: F's
+constant entries are written once and only its 42 state-dependent ones per step, and every
+intermediate lives in preallocated 15x15 buffers (numpy's per-call cost, not the flops, is
+what a 15-state filter pays for), with the same results as :func:`continuous_F` and
+:func:`propagate_covariance`.
 """
 
 from __future__ import annotations

@@ -32,7 +32,7 @@ from quadlocd.core.events import (
 )
 from quadlocd.core.timebase import FcClock
 from quadlocd.protocols import mavlink
-from quadlocd.protocols.marvelmind import MarvelmindDecoder, frame_to_event
+from quadlocd.protocols.marvelmind import MarvelmindDecoder
 from quadlocd.protocols.sfm3000 import Sfm3000Decoder
 from quadlocd.protocols.tlog import PAYLOAD_MARVELMIND, PAYLOAD_SFM3000, packet_header, untunnel, untunnel_packet
 
@@ -78,6 +78,7 @@ class RecordingDecoder:
         self._last_source_t: dict[str, float] = {}
         self._last_mag: tuple[float, ...] | None = None
         self._last_pressure: float | None = None
+        self._last_press_abs: float | None = None  # SCALED_PRESSURE.press_abs (hPa) of the last baro event
 
     def _own(self, msg: mavlink.MavMessage) -> bool:
         return bool(msg.get_srcSystem() == self.settings.system_id
@@ -127,11 +128,10 @@ class RecordingDecoder:
         return self.clock.to_local(t_fc)
 
     def _imu(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
-        rank = IMU_PRIORITY.index(name)
-        if self._imu_type is None or rank < IMU_PRIORITY.index(self._imu_type):
-            self._imu_type = name
         if name != self._imu_type:
-            return []
+            if self._imu_type is not None and IMU_PRIORITY.index(name) >= IMU_PRIORITY.index(self._imu_type):
+                return []
+            self._imu_type = name  # the first, or a preferred type
         t = self._fc_time(arrival_s, msg, name)
         if t is None:
             return []
@@ -161,6 +161,10 @@ class RecordingDecoder:
 
     def _baro(self, arrival_s: float, msg: mavlink.MavMessage) -> list[SensorEvent]:
         t = self._fc_time(arrival_s, msg, "SCALED_PRESSURE")
+        if t is not None and msg.press_abs == self._last_press_abs:
+            # The last event's reading again (so valid, same pressure): a duplicate, known before converting it.
+            self.counters.duplicates[Source.BARO] += 1
+            return []
         ev = mavlink.scaled_pressure_to_event(msg, t) if t is not None else None
         if not isinstance(ev, BaroEvent):
             self.counters.decode_errors[Source.BARO] += 1
@@ -169,6 +173,7 @@ class RecordingDecoder:
             self.counters.duplicates[Source.BARO] += 1
             return []
         self._last_pressure = ev.pressure_pa
+        self._last_press_abs = msg.press_abs
         self.counters.events[Source.BARO] += 1
         return [ev]
 
@@ -203,7 +208,7 @@ class RecordingDecoder:
         kind, data = tunnel
         if kind == PAYLOAD_MARVELMIND:
             t = arrival_s - self.settings.marvelmind_latency_s
-            events = [ev for f in self.marvelmind.feed(data) if (ev := frame_to_event(f, t)) is not None]
+            events = self.marvelmind.feed_events(data, t)
             self.counters.events[Source.MARVELMIND] += len(events)
             return events
         if kind == PAYLOAD_SFM3000:

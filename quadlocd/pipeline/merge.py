@@ -39,11 +39,16 @@ class ReorderBuffer:
 
     def push(self, event: SensorEvent, arrival_s: float) -> list[SensorEvent]:
         """Add an event that arrived at ``arrival_s``; return the events now due, in time order."""
-        if event.t < self._released_t:
+        t = event.t
+        heap = self._heap
+        if t < self._released_t:
             self.stats.late += 1
         else:
-            heapq.heappush(self._heap, (event.t, next(self._order), event))
-        return self.release_until(arrival_s - self.horizon_s)
+            heapq.heappush(heap, (t, next(self._order), event))
+        until = arrival_s - self.horizon_s
+        if not heap or heap[0][0] > until:
+            return []
+        return self.release_until(until)
 
     def release_until(self, t_s: float) -> list[SensorEvent]:
         """Pop every event with ``t <= t_s`` in time order (arrival order among equal times)."""

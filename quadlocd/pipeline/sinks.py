@@ -5,8 +5,6 @@ from __future__ import annotations
 import math
 from typing import TextIO
 
-import numpy as np
-
 from quadlocd.core.outputs import NavSolution
 
 ESTIMATE_COLUMNS = (
@@ -15,8 +13,8 @@ ESTIMATE_COLUMNS = (
 )
 """The leading columns are the contract; the rest are quadlocd's extensions (appended only)."""
 
-_STD_INDEX = np.array([0, 1, 2, 3, 4, 5, 8])
-"""Diagonal entries of P written as standard deviations: position, velocity, yaw."""
+_ROW = "%.6f,%.5f,%.5f,%.5f,%.5f,%.5f,%.5f,%.6f,%.6f,%.6f,%.5f,%.5f,%.5f,%d,%.5f,%.5f,%.5f,%.6f,%s,%.3f,%d\n"
+"""One row of ESTIMATE_COLUMNS (units: s, m, m/s, rad; the std_* columns from the diagonal of P)."""
 
 
 class EstimateCsvWriter:
@@ -37,11 +35,11 @@ class EstimateCsvWriter:
         pn, pe, pd = sol.p_n.tolist()
         vn, ve, vd = sol.v_n.tolist()
         roll, pitch, yaw = sol.euler
-        s_n, s_e, s_d, s_vn, s_ve, s_vd, s_yaw = np.sqrt(sol.P.diagonal()[_STD_INDEX]).tolist()
+        d = sol.P.diagonal().tolist()
+        # Standard deviations as np.sqrt gives them: NaN for a negative or NaN variance.
+        s_n, s_e, s_d, s_vn, s_ve, s_vd, s_yaw = [
+            math.sqrt(x) if x >= 0.0 else math.nan for x in (d[0], d[1], d[2], d[3], d[4], d[5], d[8])]
         since = sol.since_position_s if math.isfinite(sol.since_position_s) else -1.0
-        self.stream.write(
-            f"{sol.t:.6f},{pn:.5f},{pe:.5f},{pd:.5f},{vn:.5f},{ve:.5f},{vd:.5f},"
-            f"{roll:.6f},{pitch:.6f},{yaw:.6f},{s_n:.5f},{s_e:.5f},{s_d:.5f},{int(in_outage)},"
-            f"{s_vn:.5f},{s_ve:.5f},{s_vd:.5f},{s_yaw:.6f},{sol.mode},{since:.3f},{sol.reset_counter}\n"
-        )
+        self.stream.write(_ROW % (sol.t, pn, pe, pd, vn, ve, vd, roll, pitch, yaw, s_n, s_e, s_d, in_outage,
+                                  s_vn, s_ve, s_vd, s_yaw, sol.mode, since, sol.reset_counter))
         self.rows += 1

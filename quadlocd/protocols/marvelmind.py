@@ -18,6 +18,7 @@ import math
 import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import overload
 
 import numpy as np
 from fastcrc.crc16 import modbus as _modbus  # compiled CRC (a pymavlink dependency)
@@ -107,6 +108,22 @@ def _is_nt(code: int) -> bool:
     return code & 0x0080 != 0
 
 
+def _source_time_s(code: int, timestamp: int, in_ms: bool) -> float:
+    """A packet's timestamp in seconds: Unix time for NT codes, else as :func:`_regular_timestamp_s`."""
+    return timestamp / 1000.0 if _is_nt(code) else _regular_timestamp_s(timestamp, in_ms)
+
+
+def _position_m(code: int, x: int, y: int, z: int) -> Vec:
+    """A hedgehog position in metres in the map frame from its wire units (cm for 0x0001, else mm)."""
+    unit_m = 0.01 if code == CODE_POSITION_CM else 0.001
+    return np.array([x * unit_m, y * unit_m, z * unit_m])
+
+
+def _ranges_m(slots: tuple[tuple[int, int], ...]) -> tuple[tuple[int, float], ...]:
+    """``(beacon_address, distance in m)`` of the used ``(address, distance_mm)`` slots."""
+    return tuple([(a, d / 1000.0) for a, d in slots if a != 0])
+
+
 # --- frames ---------------------------------------------------------------------------------
 
 
@@ -136,8 +153,7 @@ class HedgePosition:
     @property
     def p_m(self) -> Vec:
         """Position in metres in the Marvelmind map frame (z up)."""
-        unit_m = 0.01 if self.code == CODE_POSITION_CM else 0.001
-        return np.array([self.x, self.y, self.z], dtype=np.float64) * unit_m
+        return _position_m(self.code, self.x, self.y, self.z)
 
     @property
     def v_m(self) -> Vec | None:
@@ -154,9 +170,7 @@ class HedgePosition:
     @property
     def t_source_s(self) -> float:
         """Marvelmind timestamp in seconds (Unix time for 0x0081)."""
-        if _is_nt(self.code):
-            return self.timestamp / 1000.0
-        return _regular_timestamp_s(self.timestamp, bool(self.flags & FLAG_TIMESTAMP_MS))
+        return _source_time_s(self.code, self.timestamp, bool(self.flags & FLAG_TIMESTAMP_MS))
 
 
 @dataclass(frozen=True, slots=True)
@@ -196,14 +210,12 @@ class RawDistances:
     @property
     def ranges(self) -> tuple[tuple[int, float], ...]:
         """``(beacon_address, distance in m)`` for the used slots."""
-        return tuple([(a, d / 1000.0) for a, d in self.slots if a != 0])
+        return _ranges_m(self.slots)
 
     @property
     def t_source_s(self) -> float:
         """Marvelmind timestamp in seconds (Unix time for 0x0084)."""
-        if _is_nt(self.code):
-            return self.timestamp / 1000.0
-        return _regular_timestamp_s(self.timestamp, self.timestamp_ms)
+        return _source_time_s(self.code, self.timestamp, self.timestamp_ms)
 
 
 @dataclass(frozen=True, slots=True)
@@ -395,6 +407,38 @@ def _parse_user(code: int, payload: bytes, timestamp_ms: bool) -> Frame:
 _Parser = Callable[[int, bytes, bool], Frame]
 
 
+# Payload -> core event, for the frames frame_to_event converts (the same values, without the frame).
+def _position_event(code: int, payload: bytes, timestamp_ms: bool, t: float) -> SensorEvent | None:
+    record = _POS_CM if code == CODE_POSITION_CM else _POS_MM if code == CODE_POSITION_MM else _POS_NT
+    ts, x, y, z, flags, addr, _ = record.unpack_from(payload)
+    if flags & FLAG_NOT_AVAILABLE:
+        return None
+    return HedgePositionEvent(t=t, p_m=_position_m(code, x, y, z), hedge_address=addr, flags=flags,
+                              t_source=_source_time_s(code, ts, bool(flags & FLAG_TIMESTAMP_MS)))
+
+
+def _ranges_event(code: int, payload: bytes, timestamp_ms: bool, t: float) -> SensorEvent | None:
+    h, a0, d0, a1, d1, a2, d2, a3, d3 = _DIST_SLOTS.unpack_from(payload)
+    ts, _ = (_DIST_TAIL_NT if _is_nt(code) else _DIST_TAIL).unpack_from(payload, _DIST_SLOTS.size)
+    ranges = _ranges_m(((a0, d0), (a1, d1), (a2, d2), (a3, d3)))
+    if not ranges:
+        return None
+    return RangesEvent(t=t, hedge_address=h, ranges=ranges, t_source=_source_time_s(code, ts, timestamp_ms))
+
+
+def _beacons_event(code: int, payload: bytes, timestamp_ms: bool, t: float) -> SensorEvent | None:
+    frame = _parse_beacons(code, payload, timestamp_ms)
+    assert isinstance(frame, BeaconPositions)
+    return BeaconPositionsEvent(t=t, beacons=frame.positions_m)
+
+
+def _no_event(code: int, payload: bytes, timestamp_ms: bool, t: float) -> SensorEvent | None:
+    return None
+
+
+_EventParser = Callable[[int, bytes, bool, float], SensorEvent | None]
+
+
 @dataclass(frozen=True, slots=True)
 class _Spec:
     """Length rule of one data code: ``N == size`` (fixed), ``N >= size``, or ``N == 1 + record*n``."""
@@ -402,6 +446,8 @@ class _Spec:
     size: int
     fixed: bool
     parse: _Parser
+    event: _EventParser = _no_event
+    """The frame's core event straight from the payload (what frame_to_event gives), or None."""
     record: int = 0
 
     def length_ok(self, n: int) -> bool:
@@ -411,13 +457,13 @@ class _Spec:
 
 
 _SPECS: dict[int, _Spec] = {
-    CODE_POSITION_CM: _Spec(_POS_CM.size, True, _parse_position),
-    CODE_POSITION_MM: _Spec(_POS_MM.size, True, _parse_position),
-    CODE_NT_POSITION_MM: _Spec(_POS_NT.size, False, _parse_position),
-    CODE_BEACONS_CM: _Spec(1, False, _parse_beacons, _BEACON_CM.size),
-    CODE_BEACONS_MM: _Spec(1, False, _parse_beacons, _BEACON_MM.size),
-    CODE_RAW_DISTANCES: _Spec(_DIST_SLOTS.size + _DIST_TAIL.size, True, _parse_distances),
-    CODE_NT_RAW_DISTANCES: _Spec(_DIST_SLOTS.size + _DIST_TAIL_NT.size, False, _parse_distances),
+    CODE_POSITION_CM: _Spec(_POS_CM.size, True, _parse_position, _position_event),
+    CODE_POSITION_MM: _Spec(_POS_MM.size, True, _parse_position, _position_event),
+    CODE_NT_POSITION_MM: _Spec(_POS_NT.size, False, _parse_position, _position_event),
+    CODE_BEACONS_CM: _Spec(1, False, _parse_beacons, _beacons_event, _BEACON_CM.size),
+    CODE_BEACONS_MM: _Spec(1, False, _parse_beacons, _beacons_event, _BEACON_MM.size),
+    CODE_RAW_DISTANCES: _Spec(_DIST_SLOTS.size + _DIST_TAIL.size, True, _parse_distances, _ranges_event),
+    CODE_NT_RAW_DISTANCES: _Spec(_DIST_SLOTS.size + _DIST_TAIL_NT.size, False, _parse_distances, _ranges_event),
     CODE_IMU_RAW: _Spec(_IMU_RAW.size, True, _parse_imu_raw),
     CODE_NT_IMU_RAW: _Spec(_IMU_RAW_NT.size, False, _parse_imu_raw),
     CODE_IMU_FUSION: _Spec(_FUSION.size, True, _parse_fusion),
@@ -429,6 +475,13 @@ _SPECS: dict[int, _Spec] = {
 }
 """Known data codes. Regular codes have fixed lengths (protocols.md 1.2); NT codes and 0x0280
 have a documented minimum and may grow (extra bytes are ignored)."""
+
+_POSITION_FLAGS_AT = {
+    CODE_POSITION_CM: struct.calcsize("<Ihhh"),
+    CODE_POSITION_MM: struct.calcsize("<Iiii"),
+    CODE_NT_POSITION_MM: struct.calcsize("<qiii"),
+}
+"""Offset of the flags byte in the payload of each position code."""
 
 
 # --- decoder --------------------------------------------------------------------------------
@@ -480,7 +533,23 @@ class MarvelmindDecoder:
 
     def feed(self, data: bytes) -> list[Frame]:
         """Consume ``data``; return every complete, length- and CRC-valid frame, in order."""
+        return self._decode(data, None)
+
+    def feed_events(self, data: bytes, t: float) -> list[SensorEvent]:
+        """Like :meth:`feed`, but return the core events of the frames (``frame_to_event(frame, t)`` of
+        each, Nones left out), parsed straight from the payloads; the same state and counters."""
+        return self._decode(data, t)
+
+    @overload
+    def _decode(self, data: bytes, t: None) -> list[Frame]: ...
+
+    @overload
+    def _decode(self, data: bytes, t: float) -> list[SensorEvent]: ...
+
+    def _decode(self, data: bytes, t: float | None) -> list[Frame] | list[SensorEvent]:
+        """The scan of :meth:`feed` (``t`` None: frames) and :meth:`feed_events` (events at ``t``)."""
         frames: list[Frame] = []
+        out: list[SensorEvent] = []
         work = self._buf + data if self._buf else bytes(data)
         stats = self.stats
         n = len(work)
@@ -490,7 +559,7 @@ class MarvelmindDecoder:
             if i < 0:
                 stats.skipped_bytes += n - pos
                 self._buf = b""
-                return frames
+                return frames if t is None else out
             stats.skipped_bytes += i - pos
             pos = i + 1  # where the search goes on if this candidate is rejected
             avail = n - i
@@ -521,23 +590,28 @@ class MarvelmindDecoder:
                 stats.crc_errors += 1
                 stats.skipped_bytes += 1
                 continue
+            payload = work[i + HEADER_LEN : end - CRC_LEN]
             try:
-                frame = spec.parse(code, work[i + HEADER_LEN : end - CRC_LEN], self._timestamp_ms)
+                if t is None:
+                    frames.append(spec.parse(code, payload, self._timestamp_ms))
+                elif (ev := spec.event(code, payload, self._timestamp_ms, t)) is not None:
+                    out.append(ev)
             except DecodeError:
                 stats.length_errors += 1
                 stats.skipped_bytes += 1
                 continue
             stats.frames += 1
             stats.frame_bytes += end - i
-            if isinstance(frame, HedgePosition):
-                if not frame.valid:
+            flags_at = _POSITION_FLAGS_AT.get(code)
+            if flags_at is not None:
+                flags = payload[flags_at]
+                if flags & FLAG_NOT_AVAILABLE:
                     stats.invalid_fixes += 1
-                if not _is_nt(frame.code):
-                    self._timestamp_ms = bool(frame.flags & FLAG_TIMESTAMP_MS)
-            frames.append(frame)
+                if not _is_nt(code):
+                    self._timestamp_ms = bool(flags & FLAG_TIMESTAMP_MS)
             pos = end
         self._buf = work[i:]
-        return frames
+        return frames if t is None else out
 
 
 # --- encoder (simulator) --------------------------------------------------------------------

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from enum import Enum, auto
 from pathlib import Path
 from types import TracebackType
-from typing import BinaryIO, Final
+from typing import Any, BinaryIO, Final
 
 from fastcrc.crc16 import mcrf4xx as crc16_mcrf4xx  # MAVLink's X.25 CRC, compiled (a pymavlink dependency)
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -203,7 +203,8 @@ class TlogReader:
     CRC cannot be checked) is skipped (or kept) by its header length if another record starts
     plausibly right after it or the file ends there. Anywhere else the reader scans forward
     byte by byte for a CRC-checked record that is itself followed by a plausible record start
-    (or, once some record has been accepted, by the end of the file). A file ending inside a
+    (or, once some record has been accepted, by the end of the file or a tail too short for a
+    record header). A file ending inside a
     record (a tail that can be the start of one) ends the iteration cleanly. Timestamps are
     returned as stored, in file order.
 
@@ -339,12 +340,12 @@ class TlogReader:
     def _followed_plausibly(self, pos: int, t_usec: int, allow_end: bool) -> bool:
         """Whether offset ``pos``, just after a record stamped ``t_usec``, starts another record.
 
-        With ``allow_end``, the end of the file, or a tail that can be the start of a truncated
-        record, also counts.
+        With ``allow_end``, the end of the file also counts, or a tail too short to hold a record
+        header (junk, or the start of a truncated record).
         """
         avail = self._ensure(pos, _TIME_LEN + 3)
         if avail < _TIME_LEN + 3:
-            return allow_end and (avail == 0 or self._starts_record(pos - self._base, avail, t_usec))
+            return allow_end
         return self._starts_record(pos - self._base, avail, t_usec)
 
     def _confirmed_later(self, start: int, pos: int, t_usec: int) -> bool:
@@ -481,7 +482,7 @@ class TlogReader:
             pos = found
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class _PlainType:
     """A message type without array or string fields: decoded by :func:`_decode_plain`."""
 
@@ -489,6 +490,9 @@ class _PlainType:
     unpacker: struct.Struct
     order: tuple[int, ...] | None
     """Wire position of each constructor argument (None: the same order)."""
+    template: dict[str, Any] | None = None
+    """What the type's constructor sets besides the fields (from its first message): later messages of the
+    type are built from it and their fields without running the constructor."""
 
 
 _PLAIN_TYPES: dict[int, _PlainType | None] = {}
@@ -519,17 +523,29 @@ def _decode_plain(packet: bytes, msg_id: int, plain: _PlainType) -> MavMessage:
         fields = unpacker.unpack_from(packet, start)
     else:  # MAVLink 2 truncates trailing zero bytes of the payload
         fields = unpacker.unpack(packet[start : start + length] + bytes(unpacker.size - length))
-    msg = plain.cls(*fields) if plain.order is None else plain.cls(*[fields[k] for k in plain.order])
+    if plain.order is not None:
+        fields = tuple([fields[k] for k in plain.order])
+    cls = plain.cls
+    if plain.template is None:
+        msg = cls(*fields)
+        plain.template = {k: v for k, v in msg.__dict__.items() if k not in cls.fieldnames}
+        attrs = msg.__dict__
+    else:
+        msg = object.__new__(cls)
+        attrs = dict(zip(cls.fieldnames, fields, strict=True))
+        attrs.update(plain.template)
     msgbuf = bytearray(packet)
     end = start + length
-    msg._signed = False
-    msg._msgbuf = msgbuf
-    msg._payload = msgbuf[6:-_CRC_LEN]  # as pymavlink sets it (from byte 6 for v1 and v2 alike)
-    msg._crc = packet[end] | packet[end + 1] << 8
+    attrs["_signed"] = False
+    attrs["_msgbuf"] = msgbuf
+    attrs["_payload"] = msgbuf[6:-_CRC_LEN]  # as pymavlink sets it (from byte 6 for v1 and v2 alike)
+    attrs["_crc"] = packet[end] | packet[end + 1] << 8
+    header = mavlink2.MAVLink_header
     if v2:
-        msg._header = mavlink2.MAVLink_header(msg_id, packet[2], packet[3], length, packet[4], packet[5], packet[6])
+        attrs["_header"] = header(msg_id, packet[2], packet[3], length, packet[4], packet[5], packet[6])
     else:
-        msg._header = mavlink2.MAVLink_header(msg_id, 0, 0, length, packet[2], packet[3], packet[4])
+        attrs["_header"] = header(msg_id, 0, 0, length, packet[2], packet[3], packet[4])
+    msg.__dict__ = attrs
     return msg
 
 

@@ -52,6 +52,6 @@ def body_velocity(state: NominalState, v_meas: Array, omega_meas_b: Array, lever
     h = AC @ state.v_n + axes @ rot
     H = np.zeros((3, N_STATES))
     H[:, DV] = AC
-    H[:, PSI] = -AC @ skew(state.v_n)
-    H[:, BG] = -axes @ skew(lever)
+    H[:, PSI] = AC @ skew(-state.v_n)  # -AC [v x], the sign moved into the skew matrix (exact)
+    H[:, BG] = axes @ skew(-lever)
     return Measurement(h - v_meas, H, np.diag(np.square(sigmas)))

@@ -85,10 +85,10 @@ def ref_parse(code: int, p: bytes, ts_ms: bool) -> mm.Frame | None:
         return RawDistances(code, h, pairs, ts, shift, ts_ms)
     if code in (0x0003, 0x0083):
         *v, ts = struct.unpack_from("<9h6xq4x" if nt else "<9h6xI4x", p)
-        return RawImu(code, tuple(v[0:3]), tuple(v[3:6]), tuple(v[6:9]), ts, ts_ms)  # type: ignore[arg-type]
+        return RawImu(code, tuple(v[0:3]), tuple(v[3:6]), tuple(v[6:9]), ts, ts_ms)
     if code in (0x0005, 0x0085):
         *v, ts = struct.unpack_from("<iii4h3h3h2xq4x" if nt else "<iii4h3h3h2xI4x", p)
-        return ImuFusion(code, tuple(v[0:3]), tuple(v[3:7]), tuple(v[7:10]), tuple(v[10:13]),  # type: ignore[arg-type]
+        return ImuFusion(code, tuple(v[0:3]), tuple(v[3:7]), tuple(v[7:10]), tuple(v[10:13]),
                          ts, ts_ms)
     if code == 0x0006:
         return Telemetry(*struct.unpack_from("<Hb", p))
