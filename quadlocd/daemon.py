@@ -60,8 +60,7 @@ from quadlocd.protocols.tlog import (
     PAYLOAD_MARVELMIND,
     PAYLOAD_SFM3000,
     packet_header,
-    tunnel_message_for_sfm3000,
-    tunnel_messages_for_serial,
+    tunnel_packets,
 )
 
 _log = structlog.get_logger("quadlocd.daemon")
@@ -143,7 +142,7 @@ class Daemon:
                                  max_total_bytes=rec.max_total_mb * 1_000_000,
                                  flush_interval_s=rec.flush_interval_s, max_file_s=rec.max_file_s) \
             if rec.enabled else None
-        self._recorder_mav = mavlink.new_mav(cfg.mavlink.system_id, cfg.mavlink.component_id)
+        self._tunnel_seq = 0
         self._parser = mavlink.new_mav(0, 0)
         self.pipeline = app.pipeline(cfg, on_solution=self._on_solution, on_status=self._on_status,
                                      on_event=self._on_event)
@@ -211,24 +210,26 @@ class Daemon:
             msg = self._parser.decode(bytearray(packet))
             self.pipeline.feed(t, msg)
 
-    def _record_tunnel(self, t: float, messages: list[mavlink.MavMessage]) -> None:
+    def _record_tunnel(self, t: float, kind: int, data: bytes) -> None:
+        """Record device bytes as TUNNEL packets of our own ids (their own sequence numbers)."""
         if self.recorder is None:
             return
-        mav = self._recorder_mav
-        for m in messages:
-            self.recorder.write(t, bytes(m.pack(mav)))
-            mav.seq = (mav.seq + 1) % 256
+        m = self.cfg.mavlink
+        packets = tunnel_packets(self._tunnel_seq, m.system_id, m.component_id, kind, data)
+        self._tunnel_seq = (self._tunnel_seq + len(packets)) % 256
+        for packet in packets:
+            self.recorder.write(t, packet)
 
     def _on_marvelmind_bytes(self, t: float, data: bytes) -> None:
         self._arrival_monotonic = time.monotonic()
         t = self._stamp(t)
-        self._record_tunnel(t, tunnel_messages_for_serial(data))
+        self._record_tunnel(t, PAYLOAD_MARVELMIND, data)
         self.pipeline.feed_device(t, PAYLOAD_MARVELMIND, data)
 
     def _on_flow_read(self, t: float, raw3: bytes) -> None:
         self._arrival_monotonic = time.monotonic()
         t = self._stamp(t)
-        self._record_tunnel(t, [tunnel_message_for_sfm3000(raw3)])
+        self._record_tunnel(t, PAYLOAD_SFM3000, raw3)
         self.pipeline.feed_device(t, PAYLOAD_SFM3000, raw3)
 
     def _on_fc_reboot(self, reason: str) -> None:

@@ -624,3 +624,21 @@ def untunnel(msg: MavMessage) -> tuple[int, bytes] | None:
     if length > TUNNEL_MAX_PAYLOAD:
         raise DecodeError(f"TUNNEL payload_length {length} exceeds {TUNNEL_MAX_PAYLOAD}")
     return int(msg.payload_type), bytes(msg.payload[:length])
+
+
+_TUNNEL_CRC_EXTRA = bytes((mavlink2.MAVLink_tunnel_message.crc_extra,))
+_TUNNEL_ID_BYTES = TUNNEL_ID.to_bytes(3, "little")
+
+
+def tunnel_packets(seq: int, system_id: int, component_id: int, payload_type: int, data: bytes) -> list[bytes]:
+    """The unsigned MAVLink 2 TUNNEL packets carrying ``data`` (1..128 bytes each), sequence numbers
+    from ``seq``: byte for byte what pymavlink packs, without building message objects (the daemon
+    records every device read this way)."""
+    out = []
+    for k, i in enumerate(range(0, len(data), TUNNEL_MAX_PAYLOAD)):
+        chunk = data[i : i + TUNNEL_MAX_PAYLOAD]
+        payload = (_TUNNEL_FIELDS.pack(payload_type, 0, 0, len(chunk)) + chunk).rstrip(b"\0") or b"\0"
+        body = bytes((len(payload), 0, 0, (seq + k) & 0xFF, system_id, component_id)) + _TUNNEL_ID_BYTES + payload
+        crc = crc16_mcrf4xx(_TUNNEL_CRC_EXTRA, crc16_mcrf4xx(body))
+        out.append(bytes((MAGIC_V2,)) + body + crc.to_bytes(2, "little"))
+    return out
