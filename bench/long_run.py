@@ -40,7 +40,7 @@ def main() -> int:
     ap.add_argument("--period", type=float, default=120.0, help="outage period, s")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
-    laps = max(1, round(args.hours * 3600.0 / 48.0))
+    laps = max(1, round(args.hours * 3600.0 / 45.0))  # a paper-1 lap takes about 45 s
     started = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="quadlocd-long-") as tmp:
         rec, truth_csv, cfg = simulate_to(Path(tmp), "paper-1", args.seed, route={"repeat": laps})
@@ -75,7 +75,9 @@ def main() -> int:
               f"{100 * np.mean(nees[m] > CHI2_2_99):.1f} % |")
         k += 1
     mean, above = float(nees.mean()), float(np.mean(nees > CHI2_2_99))
-    restarts = {k: v for k, v in summary.resets.items() if k != "reposition"}
+    # filter restarts (divergence, an IMU gap); "reposition" (a re-acquisition jump after an outage)
+    # and "inflate" (covariance widening when the fixes keep failing the gate) are not restarts
+    restarts = {k: v for k, v in summary.resets.items() if k not in ("reposition", "inflate")}
     ok = 0.5 <= mean <= 4.0 and above <= 0.05 and not restarts
     print(f"overall: horizontal RMS {np.sqrt(np.mean(horiz ** 2)):.3f} m, outage mean {horiz[outage].mean():.3f} m, "
           f"NEES mean {mean:.2f}, {100 * above:.1f} % above 9.21 -> {'within bounds' if ok else 'OUT OF BOUNDS'}")

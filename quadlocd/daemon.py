@@ -69,8 +69,8 @@ ORIGIN_RETRY_S: Final = 2.0
 """Resend SET_GPS_GLOBAL_ORIGIN this often (wall s) until the FC confirms it with GPS_GLOBAL_ORIGIN."""
 HOUSEKEEPING_S: Final = 0.1
 """Period of the health checks, wall s."""
-LATENCY_SAMPLES: Final = 100_000
-"""Latency samples kept (the newest), for the p50/p99 figures."""
+LATENCY_SAMPLES: Final = 20_000
+"""Latency samples kept (the newest, in a preallocated ring: memory stays flat), for the p50/p99 figures."""
 
 
 def load_signing_key(path: str) -> bytes | None:
@@ -112,13 +112,19 @@ class DaemonStats:
     origin_confirmed: int = 0
     statustexts: int = 0
     notices: Counter[str] = field(default_factory=Counter)
-    latencies_s: list[float] = field(default_factory=list)
+    latencies_s: np.ndarray = field(default_factory=lambda: np.zeros(LATENCY_SAMPLES))
+    latency_count: int = 0
+
+    def add_latency(self, seconds: float) -> None:
+        self.latencies_s[self.latency_count % LATENCY_SAMPLES] = seconds
+        self.latency_count += 1
 
     def latency_percentiles_ms(self) -> tuple[float, float] | None:
-        """(p50, p99) in ms, None before any message."""
-        if not self.latencies_s:
+        """(p50, p99) in ms over the newest samples, None before any message."""
+        n = min(self.latency_count, LATENCY_SAMPLES)
+        if n == 0:
             return None
-        p50, p99 = np.percentile(np.array(self.latencies_s) * 1e3, [50, 99])
+        p50, p99 = np.percentile(self.latencies_s[:n] * 1e3, [50, 99])
         return float(p50), float(p99)
 
 
@@ -260,10 +266,7 @@ class Daemon:
             self.stats.send_errors += 1
             return
         self.stats.vision_sent += 1
-        lat = self.stats.latencies_s
-        lat.append(time.monotonic() - self._arrival_monotonic)
-        if len(lat) > LATENCY_SAMPLES:
-            del lat[: LATENCY_SAMPLES // 2]
+        self.stats.add_latency(time.monotonic() - self._arrival_monotonic)
 
     def _on_solution(self, sol: NavSolution, in_outage: bool) -> None:
         del in_outage

@@ -158,10 +158,12 @@ def test_arming_checks_drop_only_the_gps_ones() -> None:
     assert enabled == set(ARMING_BITS.values()) - {"All", "GPS lock", "GPS Configuration"}
 
 
-def test_parm_delay_is_the_placeholder_for_the_measured_latency() -> None:
+def test_parm_delay_is_the_measured_latency_with_its_source() -> None:
     lines = PARM.read_text(encoding="ascii").splitlines()
-    i = lines.index("VISO_DELAY_MS 10")
-    assert "measured: see docs/benchmarks.md" in lines[i - 1]
+    i = next(k for k, line in enumerate(lines) if line.startswith("VISO_DELAY_MS "))
+    comment = " ".join(lines[max(0, i - 4):i])
+    assert "docs/benchmarks.md" in comment
+    assert 5 <= float(lines[i].split()[1]) <= 50  # a FC link's latency; 0 would disable the compensation
 
 
 # --- systemd unit ----------------------------------------------------------------------------
