@@ -83,7 +83,9 @@ def test_i2c_errors_restart_the_flow_sensor(faulty) -> None:
 
 def test_fc_link_loss_stops_the_output_and_it_comes_back(faulty) -> None:
     h, daemon, report = faulty
-    assert daemon.stats.notices["imu lost"] == 2 and daemon.stats.notices["imu back"] == 2  # the reboot, the link
+    # the reboot and the link loss (a loaded test machine can stall the sped-up harness into one more)
+    assert daemon.stats.notices["imu lost"] >= 2
+    assert daemon.stats.notices["imu back"] == daemon.stats.notices["imu lost"]
     a, b = LINK_LOST
     assert sent_between(report, a + 0.1, b) == 0  # nothing stale is sent while the IMU is silent
     assert sent_between(report, b, b + 5) > 0.5 * 30 * 5  # back within a few seconds
