@@ -141,13 +141,16 @@ class Harness:
         self.hedgehog.plug()  # the port exists before the daemon opens it, as a device plugged in at boot
         try:
             async with asyncio.TaskGroup() as group:
+                running = None
                 if daemon is not None:
-                    group.create_task(_awaited(daemon(cfg, self.bus.open, stop)), name="daemon")
+                    running = group.create_task(_awaited(daemon(cfg, self.bus.open, stop)), name="daemon")
                     await asyncio.sleep(0.05)  # the daemon's socket is up before the FC speaks
                 hedgehog = group.create_task(self.hedgehog.run(), name="hedgehog")
                 await fc.run()
-                hedgehog.cancel()
                 stop.set()
+                if running is not None:
+                    await running  # stopped before its devices vanish
+                hedgehog.cancel()
         finally:
             clock.install(previous)
 
