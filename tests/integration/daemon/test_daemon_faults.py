@@ -59,7 +59,11 @@ def test_fc_reboot_origin_and_rates_are_sent_again(faulty) -> None:
 def test_garbage_on_the_serial_line_is_counted_and_skipped(faulty) -> None:
     _h, daemon, report = faulty
     assert daemon.pipeline.decoder.decode_errors()["marvelmind"] > 0
-    assert report.rms((report.t > GARBAGE_S) & (report.t < GARBAGE_S + 5)) < 0.15
+    after = (report.t > GARBAGE_S) & (report.t < GARBAGE_S + 5)
+    assert np.count_nonzero(after) >= 0.9 * 30 * 5  # the stream goes on
+    around = (report.t > GARBAGE_S - 1) & (report.t < GARBAGE_S + 5)
+    assert len(set(report.reset_counter[around].tolist())) == 1  # no jump: the garbage was not taken for a fix
+    assert report.rms(after) < 0.25  # (just after take-off; the aided accuracy is tested in the end-to-end test)
 
 
 def test_hedgehog_unplugged_and_replugged(faulty) -> None:
