@@ -1,5 +1,11 @@
 """The estimation time base of a live run: UNIX time in seconds, replaceable as a whole.
 
+By default it is the UNIX time read once when the process starts, advanced by
+``time.monotonic()``: a step of the wall clock during a run (NTP or the RTC setting the
+time after boot, an operator's ``date -s``) never steps the estimation time base, which would
+freeze or reorder every input; recordings carry UNIX-like timestamps that stay consistent
+within a run. NTP's slewing of the monotonic rate keeps it close to UNIX time.
+
 Every device session stamps what it reads with :func:`now` (s) and never calls ``time.time()``
 itself, so a composition root can run the whole daemon on another clock: the simulated
 vehicle harness installs a clock that runs ``speedup`` times faster than the wall clock
@@ -13,7 +19,20 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-_sources: list[Callable[[], float]] = [time.time]
+
+class MonotonicUnix:
+    """UNIX time at construction, advanced by ``time.monotonic()`` (immune to wall-clock steps)."""
+
+    def __init__(self) -> None:
+        self._unix0 = time.time()
+        self._mono0 = time.monotonic()
+
+    def __call__(self) -> float:
+        return self._unix0 + (time.monotonic() - self._mono0)
+
+
+_DEFAULT = MonotonicUnix()
+_sources: list[Callable[[], float]] = [_DEFAULT]
 """The installed clock (one element: a module-level cell without a global statement)."""
 
 
@@ -23,9 +42,9 @@ def now() -> float:
 
 
 def install(source: Callable[[], float] | None) -> Callable[[], float]:
-    """Make ``source`` (None: ``time.time``) the clock of :func:`now`; returns the previous one."""
+    """Make ``source`` (None: the default :class:`MonotonicUnix`) the clock of :func:`now`; returns the previous one."""
     previous = _sources[0]
-    _sources[0] = time.time if source is None else source
+    _sources[0] = _DEFAULT if source is None else source
     return previous
 
 
