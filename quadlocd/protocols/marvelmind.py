@@ -501,12 +501,15 @@ class DecoderStats:
     length_errors: int = 0
     unknown_codes: int = 0
     skipped_bytes: int = 0
+    stray_runs: int = 0
     invalid_fixes: int = 0
 
     @property
     def decode_errors(self) -> int:
-        """Rejected frame candidates: CRC, length and unknown-code errors."""
-        return self.crc_errors + self.length_errors + self.unknown_codes
+        """Rejected frame candidates (CRC, length and unknown-code errors) plus ``stray_runs``: the
+        runs of skipped bytes between frames that do not begin with a rejected candidate (line
+        noise with no frame header in it is one error per run, not none)."""
+        return self.crc_errors + self.length_errors + self.unknown_codes + self.stray_runs
 
 
 class MarvelmindDecoder:
@@ -525,6 +528,7 @@ class MarvelmindDecoder:
         self.stats = DecoderStats()
         self._buf = b""  # an incomplete candidate frame, starting with 0xFF
         self._timestamp_ms = True  # latest regular position frame's flag bit 1
+        self._in_frame_run = True  # no byte skipped since the last frame (or the start)
 
     @property
     def buffered(self) -> int:
@@ -556,17 +560,24 @@ class MarvelmindDecoder:
         pos = 0
         while True:
             i = work.find(DEST_BROADCAST, pos)
+            stray = (n if i < 0 else i) - pos
+            if stray:
+                stats.skipped_bytes += stray
+                if self._in_frame_run:
+                    stats.stray_runs += 1
+                    self._in_frame_run = False
             if i < 0:
-                stats.skipped_bytes += n - pos
                 self._buf = b""
                 return frames if t is None else out
-            stats.skipped_bytes += i - pos
             pos = i + 1  # where the search goes on if this candidate is rejected
             avail = n - i
             if avail < 2:
                 break
             if work[i + 1] not in _PACKET_TYPES:
                 stats.skipped_bytes += 1
+                if self._in_frame_run:
+                    stats.stray_runs += 1
+                    self._in_frame_run = False
                 continue
             if avail < 4:
                 break
@@ -575,6 +586,7 @@ class MarvelmindDecoder:
             if spec is None:
                 stats.unknown_codes += 1
                 stats.skipped_bytes += 1
+                self._in_frame_run = False
                 continue
             if avail < HEADER_LEN:
                 break
@@ -582,6 +594,7 @@ class MarvelmindDecoder:
             if not spec.length_ok(length):
                 stats.length_errors += 1
                 stats.skipped_bytes += 1
+                self._in_frame_run = False
                 continue
             end = i + HEADER_LEN + length + CRC_LEN
             if end > n:
@@ -589,6 +602,7 @@ class MarvelmindDecoder:
             if _modbus(work[i:end]) != 0:
                 stats.crc_errors += 1
                 stats.skipped_bytes += 1
+                self._in_frame_run = False
                 continue
             payload = work[i + HEADER_LEN : end - CRC_LEN]
             try:
@@ -599,9 +613,11 @@ class MarvelmindDecoder:
             except DecodeError:
                 stats.length_errors += 1
                 stats.skipped_bytes += 1
+                self._in_frame_run = False
                 continue
             stats.frames += 1
             stats.frame_bytes += end - i
+            self._in_frame_run = True
             flags_at = _POSITION_FLAGS_AT.get(code)
             if flags_at is not None:
                 flags = payload[flags_at]

@@ -59,6 +59,7 @@ def test_fc_reboot_origin_and_rates_are_sent_again(faulty) -> None:
 def test_garbage_on_the_serial_line_is_counted_and_skipped(faulty) -> None:
     _h, daemon, report = faulty
     assert daemon.pipeline.decoder.decode_errors()["marvelmind"] > 0
+    assert daemon.pipeline.decoder.marvelmind.stats.skipped_bytes >= 0.95 * 300  # (a byte may start a candidate)
     after = (report.t > GARBAGE_S) & (report.t < GARBAGE_S + 5)
     assert np.count_nonzero(after) >= 0.9 * 30 * 5  # the stream goes on
     around = (report.t > GARBAGE_S - 1) & (report.t < GARBAGE_S + 5)

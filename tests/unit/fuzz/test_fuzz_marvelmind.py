@@ -109,6 +109,7 @@ class Reference:
     length_errors: int = 0
     unknown_codes: int = 0
     skipped: int = 0
+    stray_runs: int = 0  # runs of skipped bytes that begin with a byte that starts no candidate
     pending: int = 0  # bytes of an incomplete candidate at the end
 
 
@@ -116,10 +117,23 @@ def ref_decode(b: bytes) -> Reference:
     """Leftmost-first scan: at each 0xFF try a frame; a rejected candidate moves on by one byte."""
     ref = Reference()
     ts_ms = True
+    after_frame = True  # nothing skipped since the last frame
+
+    def stray() -> None:
+        nonlocal after_frame
+        ref.skipped += 1
+        ref.stray_runs += after_frame
+        after_frame = False
+
+    def rejected() -> None:
+        nonlocal after_frame
+        ref.skipped += 1
+        after_frame = False
+
     i, n = 0, len(b)
     while i < n:
         if b[i] != 0xFF:
-            ref.skipped += 1
+            stray()
             i += 1
             continue
         rest = n - i
@@ -127,7 +141,7 @@ def ref_decode(b: bytes) -> Reference:
             ref.pending = rest
             break
         if b[i + 1] not in TYPES:
-            ref.skipped += 1
+            stray()
             i += 1
             continue
         if rest < 4:
@@ -136,7 +150,7 @@ def ref_decode(b: bytes) -> Reference:
         code = b[i + 2] | b[i + 3] << 8
         if code not in FIXED and code not in MINIMUM and code not in RECORD:
             ref.unknown_codes += 1
-            ref.skipped += 1
+            rejected()
             i += 1
             continue
         if rest < 5:
@@ -144,7 +158,7 @@ def ref_decode(b: bytes) -> Reference:
             break
         if not length_ok(code, b[i + 4]):
             ref.length_errors += 1
-            ref.skipped += 1
+            rejected()
             i += 1
             continue
         total = b[i + 4] + 7
@@ -153,18 +167,19 @@ def ref_decode(b: bytes) -> Reference:
             break
         if ref_crc16(b[i : i + total]) != 0:
             ref.crc_errors += 1
-            ref.skipped += 1
+            rejected()
             i += 1
             continue
         frame = ref_parse(code, b[i + 5 : i + total - 2], ts_ms)
         if frame is None:
             ref.length_errors += 1
-            ref.skipped += 1
+            rejected()
             i += 1
             continue
         if isinstance(frame, HedgePosition) and code != 0x0081:
             ts_ms = bool(frame.flags & 0x02)
         ref.frames.append((i, total, frame))
+        after_frame = True
         i += total
     return ref
 
@@ -189,10 +204,10 @@ def assert_matches_reference(data: bytes, frames: list[mm.Frame], dec: Marvelmin
     assert (s.frames, s.crc_errors, s.length_errors, s.unknown_codes) == (
         len(ref.frames), ref.crc_errors, ref.length_errors, ref.unknown_codes)
     assert s.frame_bytes == sum(length for _, length, _ in ref.frames)
-    assert (s.skipped_bytes, dec.buffered) == (ref.skipped, ref.pending)
+    assert (s.skipped_bytes, s.stray_runs, dec.buffered) == (ref.skipped, ref.stray_runs, ref.pending)
     assert s.frame_bytes + s.skipped_bytes + dec.buffered == len(data)
     assert s.invalid_fixes == sum(isinstance(f, HedgePosition) and f.flags & 1 for f in frames)
-    assert s.decode_errors == s.crc_errors + s.length_errors + s.unknown_codes
+    assert s.decode_errors == s.crc_errors + s.length_errors + s.unknown_codes + s.stray_runs
     return ref
 
 

@@ -732,7 +732,7 @@ def test_fuzz_valid_frames_in_garbage_all_decoded(parts: list[tuple[bytes, tuple
     for f, (_, (code, _payload)) in zip(frames, parts, strict=True):
         assert isinstance(f, CODE_TYPES[code])
         assert getattr(f, "code", code) == code
-    assert dec.stats.decode_errors == 0
+    assert dec.stats.decode_errors == dec.stats.stray_runs == sum(1 for j, _ in parts if j) + (len(tail) > 0)
     assert dec.stats.skipped_bytes == sum(len(j) for j, _ in parts) + len(tail)
 
 
