@@ -76,6 +76,7 @@ def estimator_params(cfg: Config, strategy: str | None = None) -> EstimatorParam
         gate_probability=est.gate_probability,
         dead_reckoning_timeout_s=est.dead_reckoning_timeout_s,
         dead_reckoning_velocity_error_mps=est.dead_reckoning_velocity_error_mps,
+        imu_gap_bridge_s=est.imu_gap_bridge_s,
         zupt=est.zupt,
     )
 

@@ -416,6 +416,10 @@ class EstimatorConfig(Section):
     """Unmodelled, slowly varying velocity-aiding error per horizontal axis (air drafts, flow calibration
     residual, heading error), m/s: while dead reckoning the horizontal position variance grows by
     its square times the squared time since the last fix (the covariance stays honest); 0: off."""
+    imu_gap_bridge_s: NonNegative = 5.0
+    """An IMU gap (lost link, stalled host) of up to this long while ultrasonic-aided is bridged: the
+    position carried with the last velocity, the covariance grown for an unseen manoeuvre. Longer
+    gaps, or any while not aided, restart the filter (it aligns again when still), seconds; 0: always restart."""
     output_hz: NonNegative = 0.0
     """Rate of estimate rows in replay, Hz; 0: one per IMU sample."""
 

@@ -339,6 +339,9 @@ class Estimator:
             self._last_imu = (ev.omega_b, ev.f_b)
             return []
         if dt > self.p.max_imu_gap_s:
+            if dt <= self.p.imu_gap_bridge_s and self.mode is Mode.AIDED:
+                self._bridge_gap(ev, dt)
+                return [self._solution()]
             self._restart("imu_gap")
             self._still.update(ev.t, ev.omega_b, ev.f_b)
             return []
@@ -360,6 +363,31 @@ class Estimator:
         self._check_health(ev.t)
         out.append(self._solution())
         return out
+
+    def _bridge_gap(self, ev: ImuEvent, dt: float) -> None:
+        """Carry the aided solution across an IMU gap of ``dt`` s instead of restarting.
+
+        A dropped link or a stalled host can lose a second of IMU data in flight; a restart would
+        need the vehicle standing still to align again. Across the gap the position moves with the
+        last velocity, and the covariance grows by what an unknown manoeuvre can do in that time:
+        ``bridge_accel_mps2`` on position (a dt^2 / 2) and velocity (a dt), ``bridge_rate_radps`` on
+        attitude (w dt, yaw capped at pi) — a vehicle standing still is taken to stay so (a tenth of
+        that). The ultrasonic updates then pull the state back (re-acquisition if needed).
+        """
+        scale = 0.1 if self._is_still else 1.0
+        a = scale * self.p.bridge_accel_mps2
+        w = scale * self.p.bridge_rate_radps * dt
+        self.state.p_n += self.state.v_n * dt
+        grow = np.zeros(N_STATES)
+        grow[DP] = (0.5 * a * dt * dt) ** 2
+        grow[DV] = (a * dt) ** 2
+        grow[PSI] = w * w
+        grow[PSI.stop - 1] = min(w * w, math.pi ** 2)
+        self.P[np.diag_indices(N_STATES)] += grow
+        self.counters.resets["imu_gap_bridged"] += 1
+        self._last_imu = (ev.omega_b, ev.f_b)
+        self._still.update(ev.t, ev.omega_b, ev.f_b)
+        self.t = ev.t
 
     def _slow(self, t: float) -> bool:
         """The estimated speed is below ``still_speed_mps`` and the recent flow speed (if any) too."""

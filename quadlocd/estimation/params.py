@@ -149,6 +149,12 @@ class EstimatorParams:
     align_min_s: float = 2.0
     align_position_wait_s: float = 10.0
     max_imu_gap_s: float = 0.5
+    imu_gap_bridge_s: float = 5.0
+    """An IMU gap longer than ``max_imu_gap_s`` but at most this, while aided, is bridged, not a restart."""
+    bridge_accel_mps2: float = 2.0
+    """Acceleration an unseen manoeuvre may have during a bridged gap, m/s^2."""
+    bridge_rate_radps: float = math.radians(30.0)
+    """Turn rate an unseen manoeuvre may have during a bridged gap, rad/s."""
     # Initial uncertainties (1 sigma).
     init_sigma_attitude_rad: float = math.radians(2.0)
     init_sigma_heading_rad: float = math.radians(30.0)
