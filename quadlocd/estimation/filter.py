@@ -63,13 +63,14 @@ from quadlocd.core.events import (
     SensorEvent,
     Source,
 )
-from quadlocd.core.frames import dcm_from_quat, earth_rate_n, map_to_ned, quat_from_euler
+from quadlocd.core.frames import dcm_from_quat, earth_rate_n, map_to_ned, quat_from_euler, quat_from_rotvec, quat_mul
 from quadlocd.core.outputs import AidStatus, Mode, NavSolution
 from quadlocd.core.units import baro_height_m
 from quadlocd.estimation import kalman
 from quadlocd.estimation.ahrs import AhrsHeading, AhrsParams
 from quadlocd.estimation.flowcal import FlowCalibration, OnlineFlowCalibration
 from quadlocd.estimation.gating import chi2_quantile, normal_quantile
+from quadlocd.estimation.heading_check import CourseHeadingCheck
 from quadlocd.estimation.magcal import field_check, tilt_compensated_heading
 from quadlocd.estimation.measurements import Measurement
 from quadlocd.estimation.measurements.body_velocity import body_velocity, sensor_axes
@@ -172,6 +173,10 @@ class Estimator:
         self._antenna = np.asarray(params.antenna_body_m, dtype=float)
         self._flow_cal_config = FlowCalibration(params.flow_scale_factor, params.flow_bias_mps)
         self._online_cal = OnlineFlowCalibration()
+        self._course_check = CourseHeadingCheck()
+        a = self._axes[0]
+        self._tube_azimuth = math.atan2(float(a[1]), float(a[0])) if math.hypot(a[0], a[1]) > 0.5 else None
+        """Azimuth of the flow tube axis in the body's horizontal plane, rad (None: a near-vertical tube)."""
         self._heading_gate = normal_quantile(0.9973)
         self._range_gate = chi2_quantile(1, params.gate_probability)
         self._pos_gate = chi2_quantile(3, params.gate_probability)
@@ -220,6 +225,7 @@ class Estimator:
         self._next_inflate_t = -math.inf
         self._fix_consistent = False
         self._is_still = False
+        self._course_check.clear()
 
     @property
     def initialised(self) -> bool:
@@ -631,6 +637,8 @@ class Estimator:
         sigma_v = vertical_velocity_sigma(alpha, qc) if strategy.quality_control else qc.sigma_vv_mps
         cal = self._flow_calibration()
         v_f = cal.apply(v_f_raw) if (cal is not None and bucket) else v_f_raw
+        if self._check_heading(t, v_f):
+            return []
         v_meas = np.array([v_f if bucket else 0.0, 0.0, 0.0])
         m = body_velocity(self.state, v_meas, self._last_imu[0], self._flow_lever, axes=self._axes,
                           sigmas=np.array([sigma_f, sigma_lat, sigma_v]))
@@ -639,6 +647,27 @@ class Estimator:
         source = Source.FLOW if 0 in rows else "nhc"
         status = self._fuse_sequential(source, "velocity", t, m, [self.p.velocity_gate_sigma] * len(rows))
         return [status]
+
+    def _check_heading(self, t: float, v_f: float) -> bool:
+        """Reset a grossly wrong heading from the course over ground (:mod:`heading_check`); whether it was."""
+        if self._tube_azimuth is None or not self.p.strategy.position_updates or t - self._last_position_t > 0.2:
+            self._course_check.clear()
+            return False
+        _, _, yaw = _euler(self.state.q_nb)
+        vn, ve, _ = self.state.v_n.tolist()
+        sigma_yaw = math.sqrt(max(float(self.P[PSI.stop - 1, PSI.stop - 1]), 0.0))
+        correction = self._course_check.update(t, vn, ve, yaw + self._tube_azimuth, sigma_yaw, v_f)
+        if correction is None:
+            return False
+        # yaw_new = yaw + correction: rotate the body about the navigation down axis.
+        self.state.q_nb = quat_mul(quat_from_rotvec(np.array([0.0, 0.0, correction])), self.state.q_nb)
+        k = PSI.stop - 1
+        self.P[k, :] = 0.0
+        self.P[:, k] = 0.0
+        self.P[k, k] = self.p.heading_reset_sigma_rad ** 2
+        self.reset_counter += 1
+        self.counters.resets["heading"] += 1
+        return True
 
     def _learn_flow(self, v_f_raw: float, c_nb: Array, roll: float, pitch: float, t: float) -> None:
         """Feed the online flow calibration with the EKF's own tube-axis speed while well aided."""

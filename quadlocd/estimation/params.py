@@ -158,6 +158,8 @@ class EstimatorParams:
     # Initial uncertainties (1 sigma).
     init_sigma_attitude_rad: float = math.radians(2.0)
     init_sigma_heading_rad: float = math.radians(30.0)
+    heading_reset_sigma_rad: float = math.radians(10.0)
+    """Yaw sigma after a heading reset from the course over ground (:mod:`heading_check`)."""
     """The alignment heading may come from a disturbed spot (steel): start with a wide prior."""
     init_sigma_gyro_bias_radps: float = math.radians(0.3)
     init_sigma_accel_bias_mps2: float = 0.1
