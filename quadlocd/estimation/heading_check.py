@@ -33,7 +33,7 @@ class HeadingCheckParams:
 
     min_speed_mps: float = 0.3
     """Horizontal speed below which a sample says nothing, m/s."""
-    min_error_rad: float = math.radians(30.0)
+    min_error_rad: float = math.radians(45.0)
     """Smallest heading error acted on, rad (smaller ones the EKF corrects itself)."""
     n_sigma: float = 5.0
     """The error must also exceed this many yaw sigmas."""

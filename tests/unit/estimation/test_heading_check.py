@@ -31,7 +31,7 @@ def fly(true_heading_deg: float, heading_error_deg: float, sideslip_deg: float, 
     return resets
 
 
-@pytest.mark.parametrize("error_deg", [-120.0, -60.0, 45.0, 90.0, 170.0])
+@pytest.mark.parametrize("error_deg", [-120.0, -60.0, 50.0, 90.0, 170.0])
 def test_a_gross_heading_error_is_reset_once_by_the_error(error_deg: float) -> None:
     resets = fly(30.0, error_deg, 0.0, 1.0, 10.0)
     assert len(resets) >= 1
@@ -52,9 +52,9 @@ def test_a_vehicle_flying_sideways_with_the_right_heading_never_resets(sideslip_
 
 
 def test_small_errors_slow_flight_and_confident_filters_never_reset() -> None:
-    assert fly(0.0, 20.0, 0.0, 1.0, 20.0) == []  # below 30 deg: the EKF's own business
+    assert fly(0.0, 40.0, 0.0, 1.0, 20.0) == []  # below 45 deg: the EKF's own business
     assert fly(0.0, 60.0, 0.0, 0.2, 20.0) == []  # too slow for the course to mean anything
-    assert fly(0.0, 40.0, 0.0, 1.0, 20.0, sigma_yaw_deg=10.0) == []  # within 5 sigma
+    assert fly(0.0, 60.0, 0.0, 1.0, 20.0, sigma_yaw_deg=13.0) == []  # within 5 sigma
 
 
 def test_disagreeing_evidence_is_not_enough() -> None:
@@ -64,3 +64,12 @@ def test_disagreeing_evidence_is_not_enough() -> None:
         t = k / RATE_HZ
         slip = math.radians(50.0 if (k // 10) % 2 else -50.0)
         assert check.update(t, math.cos(slip), math.sin(slip), 0.0, 0.02, 1.0) is None
+
+
+def test_diagonal_flight_with_an_overreading_flow_sensor_does_not_reset() -> None:
+    # 50 deg of true sideslip (beyond the 45 deg threshold) with an uncalibrated tube reading 30 % high.
+    check = CourseHeadingCheck()
+    slip = math.radians(50.0)
+    for k in range(400):
+        c = check.update(k / RATE_HZ, math.cos(slip), math.sin(slip), 0.0, 0.02, 1.3 * math.cos(slip))
+        assert c is None
