@@ -260,8 +260,7 @@ class Daemon:
         if not messages:
             return
         try:
-            for m in messages:
-                self.link.send(m)
+            self.link.send_many(messages)
         except DeviceGoneError:
             self.stats.send_errors += 1
             return
@@ -291,8 +290,7 @@ class Daemon:
         if not self.cfg.output.statustext:
             return
         try:
-            for m in mavlink.build_statustext(notice.severity, notice.text):
-                self.link.send(m)
+            self.link.send_many(mavlink.build_statustext(notice.severity, notice.text))
             self.stats.statustexts += 1
         except DeviceGoneError:
             pass

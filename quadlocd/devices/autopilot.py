@@ -40,7 +40,7 @@ import asyncio
 import contextlib
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Final
 
 import structlog
@@ -85,6 +85,7 @@ SIGNING_KEY_LEN: Final = 32
 """MAVLink 2 signing key length, bytes."""
 
 _MAX_MESSAGES_PER_WAKEUP = 1000
+_READ_SIZE = 65535  # bytes per read: any UDP datagram, or all a serial port holds
 _READER_POLL_S = 0.002
 _WATCHDOG_S = 0.5
 _NETWORK_SCHEMES = ("udpin:", "udpout:", "udpbcast:", "udp:", "tcpin:", "tcp:", "mcast:")
@@ -219,20 +220,36 @@ class AutopilotLink:
         Synchronous, so safe from any coroutine. Raises :class:`DeviceGoneError` when the link
         is not open or the write failed.
         """
+        return self.send_many((msg,))[0]
+
+    def send_many(self, msgs: Sequence[MavMessage]) -> list[bytes]:
+        """:meth:`send` for messages that go together, in one write (one UDP datagram); the packets.
+
+        Packed in order, each with the next sequence number; each packet goes to ``on_sent``.
+        """
         conn = self._conn
         if conn is None:
             raise DeviceGoneError(f"{self.url}: flight-controller link is not open")
         with self._lock:
-            conn.mav.send(msg)
-            packet = bytes(msg.get_msgbuf())
+            mav = conn.mav
+            packets = []
+            for msg in msgs:  # what MAVLink.send does, but one write for all
+                packet = bytes(msg.pack(mav))
+                mav.seq = (mav.seq + 1) % 256
+                mav.total_packets_sent += 1
+                mav.total_bytes_sent += len(packet)
+                packets.append(packet)
+            conn.write(packets[0] if len(packets) == 1 else b"".join(packets))
         if conn.portdead:  # pymavlink's serial write swallows the error and flags the port
             error = DeviceGoneError(f"{self.url}: write failed")
             self._lose(error)
             raise error
-        self._counters["sent"] += 1
+        self._counters["sent"] += len(packets)
         if self._on_sent is not None:
-            self._on_sent(clock.now(), packet)
-        return packet
+            t = clock.now()
+            for packet in packets:
+                self._on_sent(t, packet)
+        return packets
 
     async def run(self) -> None:
         """Keep the link up until cancelled; raises only CancelledError."""
@@ -309,17 +326,26 @@ class AutopilotLink:
     # -- receiving ------------------------------------------------------------------------------
 
     def _on_readable(self) -> None:
-        """add_reader callback: parse everything available, stamped with the wake-up time."""
+        """add_reader callback: read and parse everything available, stamped with the wake-up time.
+
+        Whole reads (a UDP datagram, what a serial port holds) go to the codec's ``parse_buffer``
+        (pymavlink's ``recv_msg`` would read and parse once per message, and do bookkeeping we
+        do not use).
+        """
         conn = self._conn
         if conn is None:
             return
         t, t_monotonic = clock.now(), time.monotonic()
         try:
-            for _ in range(_MAX_MESSAGES_PER_WAKEUP):
-                msg = conn.recv_msg()
-                if msg is None:
+            mav = conn.mav
+            n = 0
+            while n < _MAX_MESSAGES_PER_WAKEUP:
+                data = conn.recv(_READ_SIZE)
+                if not data:
                     return
-                self._dispatch(msg, t, t_monotonic)
+                for msg in mav.parse_buffer(data) or ():
+                    n += 1
+                    self._dispatch(msg, t, t_monotonic)
             asyncio.get_running_loop().call_soon(self._on_readable)  # a flood: let others run first
         except OSError as e:  # serial.SerialException included
             self._lose(DeviceGoneError(f"{self.url}: read failed: {e}"))

@@ -21,7 +21,7 @@ import structlog
 from quadlocd.core.errors import DeviceGoneError
 from quadlocd.core.events import SensorEvent
 from quadlocd.devices.reconnect import Backoff, Health, Reconnect
-from quadlocd.io.serial import SerialPort
+from quadlocd.io.serial import Chunk, SerialPort
 from quadlocd.protocols.marvelmind import MarvelmindDecoder, frame_to_event
 
 _log = structlog.get_logger(__name__)
@@ -73,21 +73,23 @@ class MarvelmindSession:
 
     async def _serve(self, port: SerialPort) -> None:
         """Feed chunks until the port goes (raises DeviceGoneError)."""
+        await port.deliver(self._chunk)
+
+    def _chunk(self, chunk: Chunk) -> None:
+        """One read: health, ``on_bytes``, and the decoder's events."""
+        self._reconnect.data(chunk.t, chunk.t_monotonic)
         counters = self._counters
+        counters["bytes"] += len(chunk.data)
+        counters["reads"] += 1
+        self._on_bytes(chunk.t, chunk.data)
+        if not self._decode:
+            return
+        t = chunk.t - self.latency_s
+        for frame in self.decoder.feed(chunk.data):
+            event = frame_to_event(frame, t)
+            if event is not None:
+                counters["events"] += 1
+                self._on_event(event)
         stats = self.decoder.stats
-        while True:
-            chunk = await port.read()
-            self._reconnect.data(chunk.t, chunk.t_monotonic)
-            counters["bytes"] += len(chunk.data)
-            counters["reads"] += 1
-            self._on_bytes(chunk.t, chunk.data)
-            if not self._decode:
-                continue
-            t = chunk.t - self.latency_s
-            for frame in self.decoder.feed(chunk.data):
-                event = frame_to_event(frame, t)
-                if event is not None:
-                    counters["events"] += 1
-                    self._on_event(event)
-            counters["frames"] = stats.frames
-            counters["decode_errors"] = stats.decode_errors
+        counters["frames"] = stats.frames
+        counters["decode_errors"] = stats.decode_errors

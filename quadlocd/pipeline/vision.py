@@ -44,12 +44,13 @@ def euler_error_map(roll: float, pitch: float, yaw: float) -> NDArray[np.float64
     """``A^-1`` with ``psi = A d(roll, pitch, yaw)``: n-frame small rotation -> ZYX Euler-angle errors.
 
     ``A = [[cos y cos p, -sin y, 0], [sin y cos p, cos y, 0], [-sin p, 0, 1]]`` (the Euler-rate
-    kinematics in the navigation frame); singular at pitch +-90 deg. ``roll`` does not enter.
+    kinematics in the navigation frame), inverted in closed form: ``A^-1 = [[cos y / cos p,
+    sin y / cos p, 0], [-sin y, cos y, 0], [tan p cos y, tan p sin y, 1]]``; singular at pitch
+    +-90 deg. ``roll`` does not enter.
     """
     del roll
     cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
-    a = np.array([[cy * cp, -sy, 0.0], [sy * cp, cy, 0.0], [-sp, 0.0, 1.0]])
-    return np.linalg.solve(a, np.eye(3))
+    return np.array([[cy / cp, sy / cp, 0.0], [-sy, cy, 0.0], [sp * cy / cp, sp * sy / cp, 1.0]])
 
 
 def pose_covariance(P: NDArray[np.float64], roll: float, pitch: float, yaw: float) -> NDArray[np.float64]:

@@ -1,0 +1,131 @@
+"""SerialPort on a real pseudo-terminal: read by the event loop itself, chunks to a callback or by read()."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import os
+import threading
+import time
+import tty
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from quadlocd.core.errors import DeviceGoneError
+from quadlocd.io.serial import Chunk, SerialPort
+
+
+@pytest.fixture
+def pty(tmp_path: Path) -> Iterator[tuple[int, Path]]:
+    """A raw pty: (master fd, symlink to the slave), as a udev alias leads to /dev/ttyACM0."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    link = tmp_path / "hedgehog"
+    os.symlink(os.ttyname(slave), link)
+    yield master, link
+    for fd in (master, slave):
+        with contextlib.suppress(OSError):
+            os.close(fd)
+
+
+async def until(cond: object, timeout: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():  # type: ignore[operator]
+        assert time.monotonic() < deadline, "timed out"
+        await asyncio.sleep(0.005)
+
+
+def test_a_path_is_read_on_the_event_loop_in_order_and_stamped(pty: tuple[int, Path]) -> None:
+    master, link = pty
+
+    async def main() -> None:
+        port = await SerialPort.open(str(link), 115200)
+        assert not [t for t in threading.enumerate() if t.name.startswith("serial")]  # no reader thread
+        got: list[Chunk] = []
+        on_loop: list[bool] = []
+        loop_thread = threading.get_ident()
+
+        def on_chunk(chunk: Chunk) -> None:
+            on_loop.append(threading.get_ident() == loop_thread)
+            got.append(chunk)
+
+        delivery = asyncio.create_task(port.deliver(on_chunk))
+        sent = b""
+        for k in range(20):
+            before = time.time()
+            data = bytes([k]) * (k + 1)
+            os.write(master, data)
+            sent += data
+            n = len(sent)
+            await until(lambda: sum(len(c.data) for c in got) == n)  # noqa: B023 (awaited here)
+            assert before <= got[-1].t <= time.time()
+            assert abs((time.time() - got[-1].t) - (time.monotonic() - got[-1].t_monotonic)) < 0.01
+        assert b"".join(c.data for c in got) == sent and all(on_loop)
+        assert all(a.t <= b.t for a, b in itertools.pairwise(got))
+        delivery.cancel()
+        await asyncio.gather(delivery, return_exceptions=True)
+        await port.close()
+        with pytest.raises(DeviceGoneError, match="closed"):
+            await port.read()
+
+    asyncio.run(asyncio.wait_for(main(), 10))
+
+
+def test_chunks_read_before_delivery_starts_come_first_then_hang_up_ends_it(pty: tuple[int, Path]) -> None:
+    master, link = pty
+
+    async def main() -> None:
+        port = await SerialPort.open(str(link), 115200)
+        os.write(master, b"first")
+        first = await port.read()
+        assert first.data == b"first"
+        os.write(master, b"queued")
+        await asyncio.sleep(0.1)  # read by the loop, queued: nobody is delivering yet
+        got: list[bytes] = []
+        delivery = asyncio.create_task(port.deliver(lambda c: got.append(c.data)))
+        await until(lambda: got == [b"queued"])
+        os.write(master, b"live")
+        await until(lambda: got == [b"queued", b"live"])
+        os.close(master)  # the device hangs up
+        with pytest.raises(DeviceGoneError):
+            await asyncio.wait_for(delivery, 5)
+        await port.close()
+
+    asyncio.run(asyncio.wait_for(main(), 10))
+
+
+def test_a_failing_callback_ends_the_delivery_with_its_error(pty: tuple[int, Path]) -> None:
+    master, link = pty
+
+    def broken(chunk: Chunk) -> None:
+        raise ZeroDivisionError(chunk.data)
+
+    async def main() -> None:
+        port = await SerialPort.open(str(link), 115200)
+        delivery = asyncio.create_task(port.deliver(broken))
+        await asyncio.sleep(0.05)
+        os.write(master, b"x")
+        with pytest.raises(ZeroDivisionError):
+            await asyncio.wait_for(delivery, 5)
+        await port.close()
+
+    asyncio.run(asyncio.wait_for(main(), 10))
+
+
+def test_a_silent_port_whose_path_vanishes_is_gone(pty: tuple[int, Path]) -> None:
+    _, link = pty
+
+    async def main() -> None:
+        port = await SerialPort.open(str(link), 115200, poll_s=0.02)
+        delivery = asyncio.create_task(port.deliver(lambda c: None))
+        await asyncio.sleep(0.05)
+        assert not delivery.done()
+        link.unlink()
+        with pytest.raises(DeviceGoneError, match="path vanished"):
+            await asyncio.wait_for(delivery, 5)
+        await port.close()
+
+    asyncio.run(asyncio.wait_for(main(), 10))
