@@ -20,9 +20,10 @@ from quadlocd.app import pipeline
 from quadlocd.config import Config, load_config
 from quadlocd.core.errors import InputError
 from quadlocd.evaluation.outages import OutageSchedule
+from quadlocd.pipeline.decode import PACKET_IDS
 from quadlocd.pipeline.run import Pipeline
 from quadlocd.pipeline.sinks import EstimateCsvWriter
-from quadlocd.protocols.tlog import TUNNEL_ID, TlogReader, packet_header
+from quadlocd.protocols.tlog import TlogReader
 
 
 @dataclass
@@ -64,7 +65,7 @@ def run_replay(recording: str, config: str, out: str, strategy: str | None = Non
         raise InputError(f"{recording}: no such recording")
     show = sys.stderr.isatty() if progress is None else progress
     started = time.perf_counter()
-    reader = TlogReader(recording, raw_ids=frozenset({TUNNEL_ID}))
+    reader = TlogReader(recording, raw_ids=PACKET_IDS)
     first_t = last_t = None
     next_report = 0.0
     try:
@@ -73,15 +74,15 @@ def run_replay(recording: str, config: str, out: str, strategy: str | None = Non
         raise InputError(f"{out}: cannot write the estimate: {exc.strerror}") from exc
     with stream:
         run = ReplayRun(cfg, stream, strategy, outages)
-        for rec in reader:
-            t = rec.t_usec * 1e-6
-            if rec.msg is not None:
-                run.feed(t, rec.msg)
-            elif packet_header(rec.packet)[0] == TUNNEL_ID:
-                run.feed_packet(t, rec.packet)
-            else:
+        feed, feed_packet = run.feed, run.feed_packet
+        for t_usec, msg, packet in reader:
+            t = t_usec * 1e-6
+            if msg is not None:
+                feed(t, msg)
+            elif not feed_packet(t, packet):
                 continue
-            first_t = t if first_t is None else first_t
+            if first_t is None:
+                first_t = t
             last_t = t
             if show and t >= next_report:
                 next_report = t + 10.0

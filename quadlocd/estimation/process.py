@@ -247,6 +247,12 @@ class _Workspace:
 class CovariancePropagator:
     """The covariance step of every IMU sample, :func:`continuous_F` then :func:`propagate_covariance`,
     with F's constant entries written once and every intermediate in preallocated buffers.
+
+    The steps may also be gathered (:meth:`accumulate`) and taken as one (:meth:`flush`): over the
+    interval ``T`` of ``n`` steps, F at the state of the interval's start with the ``dt``-weighted
+    mean specific force, ``Phi = I + F T + (F T)^2 / 2`` and ``Q_d`` over ``T`` (the extra attitude
+    noise as its ``dt``-weighted mean), which is how a filter runs its covariance at a lower rate
+    than its IMU (PX4's ECL does the same). One gathered step is exactly :meth:`step`.
     """
 
     def __init__(self, params: InsParams, noise: ProcessNoise) -> None:
@@ -256,6 +262,49 @@ class CovariancePropagator:
         self._F_flat = self._F.reshape(-1)
         self._quarter_q = np.empty(N_STATES)
         self._ws = _Workspace()
+        self._steps = 0
+        self._start = NominalState()
+        self._f_b: Array = np.zeros(3)
+        self._sums = [0.0] * 5  # dt, f_b * dt (3), extra_psi_psd * dt
+        self._extra = 0.0
+
+    @property
+    def pending_s(self) -> float:
+        """Length of the gathered interval not yet applied (s; 0 when none)."""
+        return self._sums[0]
+
+    def accumulate(self, state: NominalState, f_b: Array, dt: float, extra_psi_psd: float = 0.0) -> None:
+        """Gather a step as :meth:`step` would take it (``state`` at its start: copied for the first step)."""
+        sums = self._sums
+        if self._steps == 0:
+            self._start = state.copy()
+            self._f_b = f_b
+            self._extra = extra_psi_psd
+        fx, fy, fz = f_b.tolist()
+        sums[0] += dt
+        sums[1] += fx * dt
+        sums[2] += fy * dt
+        sums[3] += fz * dt
+        sums[4] += extra_psi_psd * dt
+        self._steps += 1
+
+    def flush(self, P: Array) -> Array:
+        """``P`` propagated over the gathered interval as one step (a new array), or ``P`` itself if none."""
+        n, sums = self._steps, self._sums
+        if n == 0:
+            return P
+        T = sums[0]
+        if n == 1:
+            out = self.step(P, self._start, self._f_b, T, self._extra)
+        else:
+            out = self.step(P, self._start, np.array(sums[1:4]) / T, T, sums[4] / T)
+        self.discard()
+        return out
+
+    def discard(self) -> None:
+        """Forget the gathered steps (the covariance was reset)."""
+        self._steps = 0
+        self._sums = [0.0] * 5
 
     def step(self, P: Array, state: NominalState, f_b: Array, dt: float, extra_psi_psd: float = 0.0) -> Array:
         """``P`` (N_STATES, N_STATES) propagated over ``dt`` s from ``state`` (at the step's start) with the raw

@@ -21,6 +21,8 @@ import math
 from collections import Counter
 from dataclasses import dataclass, field
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
 from quadlocd.core.errors import DecodeError
 from quadlocd.core.events import (
     AttitudeEvent,
@@ -34,10 +36,25 @@ from quadlocd.core.timebase import FcClock
 from quadlocd.protocols import mavlink
 from quadlocd.protocols.marvelmind import MarvelmindDecoder
 from quadlocd.protocols.sfm3000 import Sfm3000Decoder
-from quadlocd.protocols.tlog import PAYLOAD_MARVELMIND, PAYLOAD_SFM3000, packet_header, untunnel, untunnel_packet
+from quadlocd.protocols.tlog import (
+    PAYLOAD_MARVELMIND,
+    PAYLOAD_SFM3000,
+    TUNNEL_ID,
+    packet_fields,
+    packet_header,
+    untunnel,
+    untunnel_packet,
+)
 
 IMU_PRIORITY = ("RAW_IMU", "SCALED_IMU", "HIGHRES_IMU", "SCALED_IMU2", "SCALED_IMU3")
 """IMU message types in order of preference; the decoder follows the best one present."""
+
+PACKET_IDS: frozenset[int] = frozenset([TUNNEL_ID] + [
+    getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")
+    for name in ("TIMESYNC", *IMU_PRIORITY, "SCALED_PRESSURE", "ATTITUDE", "SYSTEM_TIME")
+])
+"""Ids of the messages the decoder reads: replay has the tlog reader leave them raw for
+:meth:`RecordingDecoder.feed_packet` (all of plain types: :func:`~quadlocd.protocols.tlog.packet_fields` reads them)."""
 
 REBOOT_BACKSTEP_S = 1.0
 """A boot clock stepping back by more than this (s) is a flight-controller reboot."""
@@ -90,11 +107,38 @@ class RecordingDecoder:
         if self._own(msg):
             if name == "TUNNEL":
                 return self._tunnel(arrival_s, msg)
-            if name == "TIMESYNC" and msg.tc1 == 0:
-                self._pending_timesync[int(msg.ts1)] = arrival_s
-                if len(self._pending_timesync) > 64:
-                    self._pending_timesync.pop(next(iter(self._pending_timesync)))
-            return []
+            return self._own_message(arrival_s, msg, name)
+        return self._fc_message(arrival_s, msg, name)
+
+    def feed_packet(self, arrival_s: float, packet: bytes) -> list[SensorEvent] | None:
+        """Decode a recorded packet left undecoded by the tlog reader (replay's fast path): what :meth:`feed`
+        gives for its message, read straight from the bytes; None for a type not in :data:`PACKET_IDS`."""
+        msg_id, system_id, component_id = packet_header(packet)
+        own = system_id == self.settings.system_id and component_id == self.settings.component_id
+        if msg_id == TUNNEL_ID:
+            if not own:
+                return []
+            try:
+                tunnel = untunnel_packet(packet)
+            except DecodeError:
+                self.counters.decode_errors["tunnel"] += 1
+                return []
+            return self._device_bytes(arrival_s, tunnel)
+        if msg_id not in PACKET_IDS or (msg := packet_fields(packet)) is None:
+            return None
+        name = msg.get_type()
+        return self._own_message(arrival_s, msg, name) if own else self._fc_message(arrival_s, msg, name)
+
+    def _own_message(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
+        """One of our own messages other than TUNNEL: our TIMESYNC requests time the FC clock."""
+        if name == "TIMESYNC" and msg.tc1 == 0:
+            self._pending_timesync[int(msg.ts1)] = arrival_s
+            if len(self._pending_timesync) > 64:
+                self._pending_timesync.pop(next(iter(self._pending_timesync)))
+        return []
+
+    def _fc_message(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
+        """A message from the flight controller (or any other sender)."""
         if name == "TIMESYNC":
             sent = self._pending_timesync.pop(int(msg.ts1), None)
             if msg.tc1 != 0 and sent is not None:
@@ -176,18 +220,6 @@ class RecordingDecoder:
         self._last_press_abs = msg.press_abs
         self.counters.events[Source.BARO] += 1
         return [ev]
-
-    def feed_packet(self, arrival_s: float, packet: bytes) -> list[SensorEvent]:
-        """Decode a recorded packet that was left undecoded (a TUNNEL: the fast path of replay)."""
-        _, system_id, component_id = packet_header(packet)
-        if system_id != self.settings.system_id or component_id != self.settings.component_id:
-            return []
-        try:
-            tunnel = untunnel_packet(packet)
-        except DecodeError:
-            self.counters.decode_errors["tunnel"] += 1
-            return []
-        return self._device_bytes(arrival_s, tunnel)
 
     def _tunnel(self, arrival_s: float, msg: mavlink.MavMessage) -> list[SensorEvent]:
         try:

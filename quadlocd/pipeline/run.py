@@ -59,9 +59,15 @@ class Pipeline:
         """One MAVLink message (pymavlink object) received or sent at ``arrival_s`` (UNIX s)."""
         self._push(arrival_s, self.decoder.feed(arrival_s, msg))
 
-    def feed_packet(self, arrival_s: float, packet: bytes) -> None:
-        """One TUNNEL packet (left undecoded by the tlog reader) recorded at ``arrival_s``."""
-        self._push(arrival_s, self.decoder.feed_packet(arrival_s, packet))
+    def feed_packet(self, arrival_s: float, packet: bytes) -> bool:
+        """One packet left undecoded by the tlog reader (TUNNEL, or another of the decoder's
+        :data:`~quadlocd.pipeline.decode.PACKET_IDS`) recorded at ``arrival_s``; False for a type the
+        decoder does not read."""
+        events = self.decoder.feed_packet(arrival_s, packet)
+        if events is None:
+            return False
+        self._push(arrival_s, events)
+        return True
 
     def feed_device(self, arrival_s: float, kind: int, data: bytes) -> None:
         """Device bytes read at ``arrival_s``; ``kind`` is the TUNNEL payload type they are recorded as."""
@@ -85,7 +91,7 @@ class Pipeline:
         return self.outages is not None and self.t0 is not None and self.outages.contains(t, self.t0)
 
     def _process(self, event: SensorEvent) -> None:
-        if isinstance(event, RangesEvent | HedgePositionEvent) and self.in_outage(event.t):
+        if self.outages is not None and isinstance(event, RangesEvent | HedgePositionEvent) and self.in_outage(event.t):
             self.withheld += 1
             return
         for out in self.estimator.handle(event):

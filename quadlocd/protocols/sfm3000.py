@@ -45,13 +45,25 @@ class InvalidReadError(DecodeError):
     """The sensor returned the all-ones pattern: no measurement (e.g. the first read)."""
 
 
-def crc8(data: bytes) -> int:
-    """Sensirion SF05 CRC-8: polynomial 0x31, init 0x00, MSB first, no final XOR."""
-    crc = 0
-    for byte in data:
-        crc ^= byte
+def _crc8_table() -> bytes:
+    """CRC-8 (polynomial 0x31, MSB first) of each single byte value: the bitwise loop, done once."""
+    table = bytearray(256)
+    for value in range(256):
+        crc = value
         for _ in range(8):
             crc = ((crc << 1) ^ 0x31) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table[value] = crc
+    return bytes(table)
+
+
+_CRC8_TABLE = _crc8_table()
+
+
+def crc8(data: bytes) -> int:
+    """Sensirion SF05 CRC-8: polynomial 0x31, init 0x00, MSB first, no final XOR (table-driven)."""
+    crc = 0
+    for byte in data:
+        crc = _CRC8_TABLE[crc ^ byte]
     return crc
 
 
@@ -66,10 +78,11 @@ def _decode_word(data: bytes) -> int:
     """Check length and CRC of one 3-byte read; return the 16-bit word."""
     if len(data) != WORD_LEN:
         raise DecodeError(f"SFM3000 read of {len(data)} bytes, expected {WORD_LEN}")
-    crc = crc8(data[:2])
-    if crc != data[2]:
-        raise DecodeError(f"SFM3000 CRC mismatch: got 0x{data[2]:02x}, computed 0x{crc:02x}")
-    return int.from_bytes(data[:2], "big")
+    msb, lsb, got = data
+    crc = _CRC8_TABLE[_CRC8_TABLE[msb] ^ lsb]  # crc8(data[:2])
+    if crc != got:
+        raise DecodeError(f"SFM3000 CRC mismatch: got 0x{got:02x}, computed 0x{crc:02x}")
+    return msb << 8 | lsb
 
 
 def encode_measurement(raw: int) -> bytes:

@@ -22,12 +22,13 @@ from __future__ import annotations
 import os
 import re
 import struct
+from collections import namedtuple
 from collections.abc import Iterator
 from dataclasses import dataclass
 from enum import Enum, auto
 from pathlib import Path
 from types import TracebackType
-from typing import Any, BinaryIO, Final
+from typing import Any, BinaryIO, Final, NamedTuple
 
 from fastcrc.crc16 import mcrf4xx as crc16_mcrf4xx  # MAVLink's X.25 CRC, compiled (a pymavlink dependency)
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -64,6 +65,7 @@ _CHUNK = 1 << 16
 _TIME = struct.Struct(">Q")
 _MAVLINK_MAP = mavlink2.mavlink_map
 _CRC_EXTRA = [bytes((k,)) for k in range(256)]
+_UNSEEN: Final[Any] = object()
 
 
 # --------------------------------------------------------------------------------------------
@@ -151,13 +153,12 @@ class TlogWriter:
 # Reading
 
 
-@dataclass(frozen=True, slots=True)
-class TlogRecord:
-    """One record: stored time (UNIX µs), the decoded message, the packet.
+class TlogRecord(NamedTuple):
+    """One record: stored time (UNIX µs), the decoded message, the packet (a named tuple: cheap to make).
 
     ``msg`` is None for an unknown id, and for the ids the reader was asked to leave undecoded
-    (``raw_ids``; their CRC has been checked all the same): :func:`packet_header` and
-    :func:`untunnel_packet` read those packets directly.
+    (``raw_ids``; their CRC has been checked all the same): :func:`packet_header`,
+    :func:`untunnel_packet` and :func:`packet_fields` read those packets directly.
     """
 
     t_usec: int
@@ -412,38 +413,55 @@ class TlogReader:
                 return TlogRecord(t_usec, self._mav.decode(bytearray(packet)), packet)
         return TlogRecord(t_usec, None, packet)
 
+    def _fast_entry(self, msg_id: int) -> tuple[bytes, _PlainType | None] | None:
+        """(CRC extra byte, plain type; None for an id left raw) of an id the fast path reads, else None."""
+        msg_type = _MAVLINK_MAP.get(msg_id)
+        if msg_type is None:
+            return None
+        if msg_id in self._raw_ids:
+            return _CRC_EXTRA[msg_type.crc_extra], None
+        plain = _plain_type(msg_id)
+        return None if plain is None else (_CRC_EXTRA[msg_type.crc_extra], plain)
+
     def _records(self) -> Iterator[TlogRecord]:
         stats = self.stats
         pos = 0
-        raw_ids = self._raw_ids
+        fast: dict[int, tuple[bytes, _PlainType | None] | None] = {}
+        make = tuple.__new__
         while True:
             # Fast path, the common case: right after an accepted record, a whole record is buffered and it
             # is an unsigned MAVLink 2 packet with a plausible time, a good CRC and an id left raw or of a
             # plain type (what _classify and _record would conclude, checked inline). Anything else takes
             # the general path.
-            buf = self._buf
-            i = pos - self._base
             ref = self._last_t
-            if len(buf) - i >= _LOOKAHEAD and ref is not None:
-                p = i + _TIME_LEN
-                (t_usec,) = _TIME.unpack_from(buf, i)
-                if buf[p] == MAGIC_V2 and buf[p + 2] == 0 and ref - _WINDOW_USEC <= t_usec <= ref + _WINDOW_USEC:
+            if ref is not None:
+                buf = self._buf
+                base = self._base
+                i = pos - base
+                last = len(buf) - _LOOKAHEAD
+                while i <= last:
+                    p = i + _TIME_LEN
+                    (t_usec,) = _TIME.unpack_from(buf, i)
+                    if buf[p] != MAGIC_V2 or buf[p + 2] or not ref - _WINDOW_USEC <= t_usec <= ref + _WINDOW_USEC:
+                        break
                     msg_id = buf[p + 7] | buf[p + 8] << 8 | buf[p + 9] << 16
-                    msg_type = _MAVLINK_MAP.get(msg_id)
-                    raw = msg_id in raw_ids
-                    plain = None if raw or msg_type is None else _plain_type(msg_id)
+                    entry = fast.get(msg_id, _UNSEEN)
+                    if entry is _UNSEEN:
+                        entry = fast[msg_id] = self._fast_entry(msg_id)
+                    if entry is None:
+                        break
                     body_end = p + _HEADER_V2 + buf[p + 1]
-                    if (raw or plain is not None) and msg_type is not None and crc16_mcrf4xx(
-                            _CRC_EXTRA[msg_type.crc_extra], crc16_mcrf4xx(buf[p + 1 : body_end])
-                    ) == buf[body_end] | buf[body_end + 1] << 8:
-                        end = body_end + _CRC_LEN
-                        packet = buf[p:end]
-                        msg = None if plain is None else _decode_plain(packet, msg_id, plain)
-                        stats.records += 1
-                        self._last_t = t_usec
-                        pos += end - i
-                        yield TlogRecord(t_usec, msg, packet)
-                        continue
+                    if crc16_mcrf4xx(entry[0], crc16_mcrf4xx(buf[p + 1 : body_end])) \
+                            != buf[body_end] | buf[body_end + 1] << 8:
+                        break
+                    i = body_end + _CRC_LEN
+                    packet = buf[p:i]
+                    plain = entry[1]
+                    stats.records += 1
+                    self._last_t = ref = t_usec
+                    pos = base + i
+                    yield make(TlogRecord, (t_usec, None if plain is None else _decode_plain(packet, msg_id, plain),
+                                            packet))
             if self._ensure(pos, 1) <= 0:
                 return
             kind, total, t_usec = self._classify(pos)
@@ -547,6 +565,53 @@ def _decode_plain(packet: bytes, msg_id: int, plain: _PlainType) -> MavMessage:
         attrs["_header"] = header(msg_id, 0, 0, length, packet[2], packet[3], packet[4])
     msg.__dict__ = attrs
     return msg
+
+
+def _fields_type(cls: type[MavMessage]) -> type[tuple[Any, ...]]:
+    """A named tuple of ``cls``'s fields (pymavlink's names and order) with ``get_type`` and ``get_fieldnames``."""
+    name: str = cls.msgname
+    names: list[str] = list(cls.fieldnames)
+
+    def get_type(self: tuple[Any, ...]) -> str:
+        return name
+
+    def get_fieldnames(self: tuple[Any, ...]) -> list[str]:
+        return names
+
+    base = namedtuple(name, names)  # type: ignore[misc]  # the names come from the dialect
+    return type(name, (base,), {"__slots__": (), "get_type": get_type, "get_fieldnames": get_fieldnames})
+
+
+_FIELDS_TYPES: dict[int, type[tuple[Any, ...]] | None] = {}
+
+
+def packet_fields(packet: bytes) -> MavMessage | None:
+    """The fields of one CRC-checked packet of a plain type (no array or string field), without a pymavlink object.
+
+    A named tuple whose attributes are the message's fields, valued as ``MAVLink.decode`` gives them,
+    with ``get_type()`` and ``get_fieldnames()`` as pymavlink's; None for other types and unknown ids.
+    The sender's ids are in the header (:func:`packet_header`).
+    """
+    msg_id = packet_header(packet)[0]
+    try:
+        view = _FIELDS_TYPES[msg_id]
+    except KeyError:
+        plain = _plain_type(msg_id) if msg_id in _MAVLINK_MAP else None
+        view = _FIELDS_TYPES[msg_id] = None if plain is None else _fields_type(plain.cls)
+    if view is None:
+        return None
+    plain = _PLAIN_TYPES[msg_id]
+    assert plain is not None
+    start = _HEADER_V2 if packet[0] == MAGIC_V2 else _HEADER_V1
+    length = packet[1]
+    unpacker = plain.unpacker
+    if length >= unpacker.size:
+        fields = unpacker.unpack_from(packet, start)
+    else:  # MAVLink 2 truncates trailing zero bytes of the payload
+        fields = unpacker.unpack(packet[start : start + length] + bytes(unpacker.size - length))
+    if plain.order is not None:
+        fields = tuple([fields[k] for k in plain.order])
+    return tuple.__new__(view, fields)
 
 
 def read_tlog(path: str | os.PathLike[str]) -> Iterator[TlogRecord]:

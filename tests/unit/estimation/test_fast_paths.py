@@ -127,3 +127,52 @@ def test_beacon_ranges_rows_equal_beacon_range() -> None:
         np.testing.assert_allclose(m.z[i], one.z[0], rtol=1e-14, atol=1e-14)
         np.testing.assert_allclose(m.H[i], one.H[0], rtol=1e-14, atol=1e-15)
     np.testing.assert_array_equal(m.R, np.eye(4) * 0.05**2)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seeds, st.integers(1, 5), st.sampled_from([0.0, 3e-7]))
+def test_gathered_covariance_steps_are_one_step_over_the_interval(seed: int, n: int, extra: float) -> None:
+    """n gathered steps = the plain step over their total time, from the first step's state, with the
+    dt-weighted mean force and extra noise; one gathered step is bit-identical to ``step``."""
+    rng = np.random.default_rng(seed)
+    P, start = _spd(rng), _state(rng)
+    dts = rng.uniform(2e-3, 6e-3, n)
+    forces = [np.array([0.3, -0.2, -9.8]) + rng.normal(0.0, 1.0, 3) for _ in range(n)]
+    extras = extra * rng.uniform(0.0, 2.0, n)
+    cov = CovariancePropagator(PARAMS, NOISE)
+    state = start.copy()
+    for dt, f_b, e in zip(dts, forces, extras, strict=True):
+        cov.accumulate(state, f_b, float(dt), float(e))
+        state.p_n += 1.0  # the state moves on between steps: the first step's state is the one used
+        state.q_nb = quat_from_euler(*rng.uniform(-1.0, 1.0, 3))
+    T = float(dts.sum())
+    assert cov.pending_s == pytest.approx(T, rel=1e-15)
+    out = cov.flush(P)
+    assert cov.pending_s == 0.0 and cov.flush(P) is P
+    if n == 1:
+        assert np.array_equal(out, CovariancePropagator(PARAMS, NOISE).step(P, start, forces[0], T, float(extras[0])))
+        return
+    f_mean = np.average(forces, axis=0, weights=dts)
+    q = noise_diag(NOISE)
+    q[PSI] += float(np.average(extras, weights=dts))
+    expected = propagate_covariance(P, continuous_F(start, f_mean, PARAMS, NOISE), T, q)
+    np.testing.assert_allclose(out, expected, rtol=1e-12, atol=1e-18)
+    assert np.array_equal(out, out.T)
+
+
+def test_gathered_steps_agree_with_the_steps_taken_one_by_one_to_third_order() -> None:
+    """Four 5 ms steps at one state as one 20 ms step: Phi(4 dt) and Phi(dt)^4 differ from the third order on."""
+    rng = np.random.default_rng(7)
+    P, state, f_b = _spd(rng), _state(rng), np.array([2.0, -1.0, -9.0])
+    one_by_one, gathered = CovariancePropagator(PARAMS, NOISE), CovariancePropagator(PARAMS, NOISE)
+    chained = P
+    for _ in range(4):
+        chained = one_by_one.step(chained, state, f_b, 0.005)
+        gathered.accumulate(state, f_b, 0.005)
+    out = gathered.flush(P)
+    # The change of P over the 20 ms is reproduced to 1e-3 of itself (here 8e-5): what is left are the
+    # third-order terms, where a mistake in the interval or the noise would be of the order of the change.
+    assert 0.0 < np.abs(out - chained).max() <= 1e-3 * np.abs(chained - P).max()
+    gathered.accumulate(state, f_b, 0.005)
+    gathered.discard()
+    assert gathered.pending_s == 0.0 and gathered.flush(P) is P

@@ -1,17 +1,24 @@
-"""RecordingDecoder's per-message rules (duplicate readings, the preferred IMU type) and the CSV row."""
+"""RecordingDecoder's per-message rules (duplicate readings, the preferred IMU type), its packet path
+against its message path, and the CSV row."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import math
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from quadlocd.core.events import BaroEvent, ImuEvent
 from quadlocd.core.outputs import Mode, NavSolution
-from quadlocd.pipeline.decode import DecoderSettings, RecordingDecoder
+from quadlocd.pipeline.decode import PACKET_IDS, DecoderSettings, RecordingDecoder
 from quadlocd.pipeline.sinks import ESTIMATE_COLUMNS, EstimateCsvWriter
+from quadlocd.protocols.tlog import TlogReader, packet_header
+
+FIXTURE = Path(__file__).parents[2] / "data" / "ardusub-small.tlog"
 
 
 def _pressure(t_ms: int, hpa: float) -> object:
@@ -30,11 +37,11 @@ def test_repeated_pressure_is_a_duplicate_and_non_finite_pressure_a_decode_error
     assert dec.counters.events["baro"] == 3
 
 
-def _scaled_imu(t_ms: int) -> object:
+def _scaled_imu(t_ms: int) -> Any:
     return mavlink2.MAVLink_scaled_imu_message(t_ms, 0, 0, -1000, 1, 2, 3, 0, 0, 0)
 
 
-def _raw_imu(t_us: int) -> object:
+def _raw_imu(t_us: int) -> Any:
     return mavlink2.MAVLink_raw_imu_message(t_us, 0, 0, -1000, 1, 2, 3, 0, 0, 0)
 
 
@@ -68,3 +75,49 @@ def test_csv_row_values_and_nan_for_a_negative_variance() -> None:
                    "0.10000,0.20000,0.30000,1,0.01000,0.02000,0.03000,0.050000,aided,-1.000,2")
     assert row2.split(",")[11] == "nan" and row2.split(",")[18:] == ["dead_reckoning", "0.250", "2"]
     assert writer.rows == 2
+
+
+def _fields(ev: object) -> tuple[str, list[object]]:
+    values = [getattr(ev, f.name) for f in dataclasses.fields(ev)]  # type: ignore[arg-type]
+    return type(ev).__name__, [v.tolist() if isinstance(v, np.ndarray) else v for v in values]
+
+
+def _both_ways(records: list[tuple[float, bytes]]) -> tuple[RecordingDecoder, RecordingDecoder]:
+    """The same packets through ``feed`` (pymavlink messages) and ``feed_packet`` (bytes): same events."""
+    by_msg, by_packet = RecordingDecoder(DecoderSettings()), RecordingDecoder(DecoderSettings())
+    mav = mavlink2.MAVLink(None)
+    for t, packet in records:
+        msg = mav.decode(bytearray(packet))
+        expected = by_msg.feed(t, msg)
+        got = by_packet.feed_packet(t, packet)
+        if packet_header(packet)[0] in PACKET_IDS:
+            assert got is not None and [_fields(e) for e in got] == [_fields(e) for e in expected], msg
+        else:
+            assert got is None and expected == []
+    assert by_packet.counters == by_msg.counters
+    assert by_packet.clock.offset_s == by_msg.clock.offset_s
+    return by_msg, by_packet
+
+
+def test_packets_decode_to_the_events_of_their_messages() -> None:
+    fc, own = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1), mavlink2.MAVLink(None, srcSystem=1, srcComponent=197)
+    records = []
+    for k in range(30):
+        t = 1.7e9 + 0.02 * k
+        msgs = [(fc, mavlink2.MAVLink_raw_imu_message(20_000 * k, 1, -2, -1000 + k, 3, 4, 5, 100, 0, -400 + k % 3)),
+                (fc, _pressure(20 * k, 1000.0 + 0.1 * (k // 3))),
+                (fc, mavlink2.MAVLink_attitude_message(20 * k, 0.1, -0.2, 3.0, 0.01, 0.02, 0.03)),
+                (own, mavlink2.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3))]
+        if k % 5 == 0:
+            msgs += [(own, mavlink2.MAVLink_timesync_message(0, 1_000_000 * k)),
+                     (fc, mavlink2.MAVLink_timesync_message(20_000_000 * k + 1000, 1_000_000 * k)),
+                     (fc, mavlink2.MAVLink_system_time_message(1_700_000_000_000_000 + 20_000 * k, 20 * k))]
+        records += [(t, bytes(m.pack(mav))) for mav, m in msgs]
+    by_msg, _ = _both_ways(records)
+    assert by_msg.counters.events["imu"] == 30 and by_msg.counters.events["baro"] == 10
+    assert by_msg.clock.quality.source == "timesync"
+
+
+def test_the_fixture_decodes_alike_from_messages_and_from_packets() -> None:
+    by_msg, _ = _both_ways([(r.t_usec * 1e-6, r.packet) for r in TlogReader(FIXTURE)])
+    assert by_msg.counters.events["imu"] > 100 and by_msg.counters.events["baro"] > 10

@@ -10,11 +10,12 @@ from typing import Any
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from quadlocd.core.events import SensorEvent
 from quadlocd.protocols import marvelmind as mm
 from quadlocd.protocols.mavlink import new_mav
-from quadlocd.protocols.tlog import TlogReader
+from quadlocd.protocols.tlog import TlogReader, packet_fields
 from tests.unit.protocols.test_marvelmind import STREAM
 
 FIXTURE = Path(__file__).parents[2] / "data" / "ardusub-small.tlog"
@@ -77,3 +78,37 @@ def test_reader_messages_equal_pymavlink_decode_for_every_record_of_the_fixture(
         assert _attributes(record.msg) == _attributes(theirs)
         types.add(record.msg.get_type())
     assert {"RAW_IMU", "SCALED_PRESSURE", "ATTITUDE", "HEARTBEAT"} <= types
+
+
+def test_packet_fields_equal_pymavlink_decode_for_every_plain_record_of_the_fixture() -> None:
+    """The field views read from the bytes: pymavlink's type name, field names and values, in its order."""
+    mav = new_mav(0, 0)
+    types = set()
+    for record in TlogReader(FIXTURE):
+        theirs = mav.decode(bytearray(record.packet))
+        view = packet_fields(record.packet)
+        if view is None:
+            assert record.msg is None or not _is_plain(theirs)
+            continue
+        assert view.get_type() == theirs.get_type()
+        assert view.get_fieldnames() == theirs.get_fieldnames()
+        assert [(k, getattr(view, k)) for k in view.get_fieldnames()] == [
+            (k, getattr(theirs, k)) for k in theirs.get_fieldnames()]
+        types.add(view.get_type())
+    assert {"RAW_IMU", "SCALED_PRESSURE", "ATTITUDE", "HEARTBEAT", "SYSTEM_TIME"} <= types
+
+
+def _is_plain(msg: Any) -> bool:
+    return sum(msg.lengths) == len(msg.lengths) and not any(c in msg.unpacker.format for c in "sc")
+
+
+def test_packet_fields_of_a_truncated_mavlink2_payload_restore_the_zeros() -> None:
+    """MAVLink 2 drops trailing zero bytes of a payload: the fields read as pymavlink reads them."""
+    mav = new_mav(1, 1)
+    msg = mavlink2.MAVLink_raw_imu_message(123456789, 5, -6, 7, 0, 0, 0, 0, 0, 0, 0, 0)
+    packet = bytes(msg.pack(mav))
+    assert packet[1] < msg.unpacker.size  # the payload was truncated
+    view = packet_fields(packet)
+    assert view is not None
+    assert tuple(view) == (123456789, 5, -6, 7, 0, 0, 0, 0, 0, 0, 0, 0)
+    assert view.time_usec == 123456789 and view.yacc == -6 and view.temperature == 0
