@@ -89,6 +89,7 @@ def decoder_settings(cfg: Config) -> DecoderSettings:
         marvelmind_latency_s=cfg.marvelmind.latency_ms * 1e-3,
         flow_offset=float(cfg.flow.offset),
         flow_scale=cfg.flow.scale,
+        hedge_positions=cfg.estimator.position_source == "hedgehog",
     )
 
 

@@ -181,6 +181,8 @@ class Daemon:
         self._origin_confirmed = False
         self._next_origin = 0.0
         self._home_sent = False
+        self._pending_solution: NavSolution | None = None
+        """The newest solution not yet given to the predictor (see ``_on_event``)."""
 
     # -- inputs (all on the event loop) -----------------------------------------------------
 
@@ -251,6 +253,13 @@ class Daemon:
         if not isinstance(ev, ImuEvent):
             return
         self._imu_in += 1
+        sol = self._pending_solution
+        if sol is not None and (self.vision.due(ev.t) or not self.predictor.active):
+            # The predictor needs only the newest solution, and only when a message may go out:
+            # corrections at the output rate, not at every solution (the result is the same).
+            self._pending_solution = None
+            est = self.pipeline.estimator
+            self.predictor.correct(sol, est.state.b_g, est.state.b_a)
         pred = self.predictor.imu(ev)
         if pred is None:
             return
@@ -270,8 +279,7 @@ class Daemon:
     def _on_solution(self, sol: NavSolution, in_outage: bool) -> None:
         del in_outage
         self._imu_fused += 1
-        est = self.pipeline.estimator
-        self.predictor.correct(sol, est.state.b_g, est.state.b_a)
+        self._pending_solution = sol
         self.vision.update(sol)
         if self._observer is not None:
             self._observer(sol)

@@ -105,6 +105,7 @@ class FcClock:
         """Forget everything (the FC rebooted: a new boot clock)."""
         self._samples: deque[tuple[float, float, float]] = deque()  # (t_mid, rtt, offset)
         self._best: list[tuple[float, float, float]] = []
+        self._best_offset: float | None = None  # median offset of ``_best``
         self._arrivals = MinLatencyClock(self.window_s)
         self._latency_min_s = 0.0
         self._offset: float | None = None
@@ -114,15 +115,20 @@ class FcClock:
         t_mid = t_send_s + 0.5 * rtt_s
         self._samples.append((t_mid, rtt_s, t_mid - tc1_s))
         self._prune(t_mid)
-        self._best = sorted(self._samples, key=lambda s: s[1])[: self.best_n]
+        self._choose_best()
         self._combine()
 
     def add_arrival(self, t_fc_s: float, arrival_s: float) -> None:
         """A message stamped ``t_fc_s`` on the FC clock arrived at companion time ``arrival_s``."""
         self._arrivals.update(t_fc_s, arrival_s)
         if self._prune(arrival_s):
-            self._best = sorted(self._samples, key=lambda s: s[1])[: self.best_n]
+            self._choose_best()
         self._combine()
+
+    def _choose_best(self) -> None:
+        """The ``best_n`` shortest round trips of the window, and their median offset."""
+        self._best = sorted(self._samples, key=lambda s: s[1])[: self.best_n]
+        self._best_offset = statistics.median(s[2] for s in self._best) if self._best else None
 
     def _prune(self, now_s: float) -> bool:
         """Drop TIMESYNC samples older than the window; whether any went."""
@@ -134,8 +140,8 @@ class FcClock:
 
     def _combine(self) -> None:
         bound = self._arrivals.offset_s
-        if self._best:
-            offset = statistics.median(s[2] for s in self._best)
+        offset = self._best_offset
+        if offset is not None:
             if bound is not None:
                 offset = min(offset, bound)
                 self._latency_min_s = bound - offset

@@ -225,6 +225,10 @@ class Estimator:
         self._next_inflate_t = -math.inf
         self._fix_consistent = False
         self._is_still = False
+        self._cov.discard()
+        self._cov_from_t = 0.0
+        self._cov_imu_steps = 0
+        self._last_imu_t: float | None = None
         self._course_check.clear()
 
     @property
@@ -336,6 +340,8 @@ class Estimator:
     # ------------------------------------------------------------------ propagation
     def _imu(self, ev: ImuEvent) -> list[Output]:
         still = self._still.update(ev.t, ev.omega_b, ev.f_b)
+        interval = math.inf if self._last_imu_t is None else ev.t - self._last_imu_t
+        self._last_imu_t = ev.t
         if not self.initialised:
             self._last_imu = (ev.omega_b, ev.f_b)
             return [self._solution()] if self._try_align(ev.t) else []
@@ -346,12 +352,16 @@ class Estimator:
             return []
         if dt > self.p.max_imu_gap_s:
             if dt <= self.p.imu_gap_bridge_s and self.mode is Mode.AIDED:
+                self._flush_covariance()
                 self._bridge_gap(ev, dt)
                 return [self._solution()]
             self._restart("imu_gap")
             self._still.update(ev.t, ev.omega_b, ev.f_b)
             return []
-        self._propagate(ev.t, ev.omega_b, ev.f_b)
+        # The covariance runs at about 1 / covariance_period_s: every IMU step at 50 Hz, every 4th at 200 Hz.
+        self._cov_imu_steps += 1
+        self._propagate(ev.t, ev.omega_b, ev.f_b,
+                        flush=(self._cov_imu_steps + 0.5) * interval >= self.p.covariance_period_s)
         if self._ahrs is not None:
             roll, pitch, _ = _euler(self.state.q_nb)
             self._ahrs.update_gyro(ev.t, ev.omega_b - self.state.b_g, roll, pitch)
@@ -402,7 +412,8 @@ class Estimator:
         recent = [abs(v) for (tf, v) in self._flow_bucket if tf >= t - _FLOW_MAX_AGE_S]
         return not recent or max(recent) < 2.0 * self.p.still_speed_mps
 
-    def _propagate(self, t: float, omega_b: Array, f_b: Array) -> None:
+    def _propagate(self, t: float, omega_b: Array, f_b: Array, flush: bool) -> None:
+        """Strapdown step to ``t``; the covariance step too if ``flush``, else gathered (``_flush_covariance``)."""
         assert self.t is not None
         dt = t - self.t
         wx, wy, wz = omega_b.tolist()
@@ -415,9 +426,20 @@ class Estimator:
             # modelled as extra attitude noise proportional to the rate, correlated over rate_error_tau_s.
             extra = (self.p.gyro_scale_uncertainty * rate) ** 2 * self.p.rate_error_tau_s
         # The covariance step linearises about the state at the start of the step: before the strapdown.
-        self.P = self._cov.step(self.P, self.state, f_b, dt, extra)
-        if self.mode is Mode.DEAD_RECKONING:
-            self._grow_dead_reckoning(self.t, t)
+        cov = self._cov
+        if not cov.pending_s:
+            self._cov_from_t = self.t
+        if flush:
+            if cov.pending_s:
+                cov.accumulate(self.state, f_b, dt, extra)
+                self.P = cov.flush(self.P)
+            else:
+                self.P = cov.step(self.P, self.state, f_b, dt, extra)
+            self._cov_imu_steps = 0
+            if self.mode is Mode.DEAD_RECKONING:
+                self._grow_dead_reckoning(self._cov_from_t, t)
+        else:
+            cov.accumulate(self.state, f_b, dt, extra)
         propagate(self.state, omega_b, f_b, dt, self.p.ins, prev=self._last_imu)
         self._last_imu = (omega_b, f_b)
         self.t = t
@@ -430,8 +452,19 @@ class Estimator:
             return False
         if t > self.t + 1e-6:
             omega, f = self._last_imu
-            self._propagate(t, omega, f)
+            self._propagate(t, omega, f, flush=True)
+        else:
+            self._flush_covariance()
         return True
+
+    def _flush_covariance(self) -> None:
+        """Apply the gathered covariance steps: P then holds at ``self.t``."""
+        if self._cov.pending_s:
+            assert self.t is not None
+            self.P = self._cov.flush(self.P)
+            self._cov_imu_steps = 0
+            if self.mode is Mode.DEAD_RECKONING:
+                self._grow_dead_reckoning(self._cov_from_t, self.t)
 
     def _check_health(self, t: float) -> None:
         d = self.P.diagonal().tolist()
@@ -442,6 +475,7 @@ class Estimator:
             raise EstimatorDivergenceError("covariance or state not finite")
         if self.p.strategy.position_updates and self.mode is Mode.AIDED \
                 and t - self._last_position_t > self.p.dead_reckoning_timeout_s:
+            self._flush_covariance()
             self.mode = Mode.DEAD_RECKONING
             self._grow_dead_reckoning(self._last_position_t, t)
         if max(d[0], d[1], d[2]) > 1e6:
@@ -479,6 +513,7 @@ class Estimator:
     def _fuse_sequential(self, source: str, kind: str, t: float, m: Measurement,
                          gates: list[float]) -> AidStatus:
         """Fuse the components of ``m`` one at a time, each refused if |normalised innovation| > its gate."""
+        self._flush_covariance()
         res = kalman.update_sequential(self.P, m.z, m.H, m.R.diagonal(), gates)
         fused_any = res.fused > 0
         rejected_any = res.fused < len(res.ratio)
@@ -492,6 +527,7 @@ class Estimator:
                          rejected_any)
 
     def _fuse_batch(self, source: str, kind: str, t: float, m: Measurement, nis_gate: float) -> AidStatus:
+        self._flush_covariance()
         HP = m.H @ self.P
         S = HP @ m.H.T + m.R
         nis = float(m.z @ np.linalg.solve(S, m.z))
@@ -661,6 +697,7 @@ class Estimator:
             return False
         # yaw_new = yaw + correction: rotate the body about the navigation down axis.
         self.state.q_nb = quat_mul(quat_from_rotvec(np.array([0.0, 0.0, correction])), self.state.q_nb)
+        self._flush_covariance()
         k = PSI.stop - 1
         self.P[k, :] = 0.0
         self.P[:, k] = 0.0

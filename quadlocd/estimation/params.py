@@ -149,6 +149,9 @@ class EstimatorParams:
     align_min_s: float = 2.0
     align_position_wait_s: float = 10.0
     max_imu_gap_s: float = 0.5
+    covariance_period_s: float = 0.02
+    """IMU steps of the covariance are gathered over about this long and taken as one (and at each
+    measurement), s: every step at 50 Hz, every 4th at 200 Hz; rows in between carry the last P."""
     imu_gap_bridge_s: float = 5.0
     """An IMU gap longer than ``max_imu_gap_s`` but at most this, while aided, is bridged, not a restart."""
     bridge_accel_mps2: float = 2.0

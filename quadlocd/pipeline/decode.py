@@ -27,6 +27,7 @@ from quadlocd.core.errors import DecodeError
 from quadlocd.core.events import (
     AttitudeEvent,
     BaroEvent,
+    BeaconPositionsEvent,
     ImuEvent,
     MagEvent,
     SensorEvent,
@@ -34,7 +35,7 @@ from quadlocd.core.events import (
 )
 from quadlocd.core.timebase import FcClock
 from quadlocd.protocols import mavlink
-from quadlocd.protocols.marvelmind import MarvelmindDecoder
+from quadlocd.protocols.marvelmind import POSITION_CODES, MarvelmindDecoder
 from quadlocd.protocols.sfm3000 import Sfm3000Decoder
 from quadlocd.protocols.tlog import (
     PAYLOAD_MARVELMIND,
@@ -69,6 +70,9 @@ class DecoderSettings:
     marvelmind_latency_s: float = 0.0
     flow_offset: float = 32000.0
     flow_scale: float = 140.0
+    hedge_positions: bool = True
+    """Whether the estimator uses the hedgehog's own fixes once the beacons are known (``position_source =
+    hedgehog``); if not, they are checked and counted but not decoded into events after the first beacon map."""
 
 
 @dataclass
@@ -242,6 +246,9 @@ class RecordingDecoder:
             t = arrival_s - self.settings.marvelmind_latency_s
             events = self.marvelmind.feed_events(data, t)
             self.counters.events[Source.MARVELMIND] += len(events)
+            if not self.settings.hedge_positions and not self.marvelmind.skip_events \
+                    and any(isinstance(e, BeaconPositionsEvent) for e in events):
+                self.marvelmind.skip_events = POSITION_CODES
             return events
         if kind == PAYLOAD_SFM3000:
             try:

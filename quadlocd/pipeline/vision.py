@@ -107,9 +107,13 @@ class VisionOutput:
             return f"filter stalled ({pred.lead_s:.1f} s)"
         return None
 
+    def due(self, t: float) -> bool:
+        """Whether a prediction for the IMU sample at ``t`` (s) would be considered for sending."""
+        return t >= self._next_t and t - self._last_t >= MIN_INTERVAL_S - 1e-6
+
     def prediction(self, pred: Prediction) -> list[MavMessage]:
         """The messages to send for the prediction at the newest IMU sample (often none)."""
-        if pred.t < self._next_t or pred.t - self._last_t < MIN_INTERVAL_S - 1e-6:
+        if not self.due(pred.t):
             return []
         reason = self._reason(pred)
         self.withheld_reason = reason

@@ -18,7 +18,7 @@ import math
 import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import overload
+from typing import Final, overload
 
 import numpy as np
 from fastcrc.crc16 import modbus as _modbus  # compiled CRC (a pymavlink dependency)
@@ -476,6 +476,9 @@ _SPECS: dict[int, _Spec] = {
 """Known data codes. Regular codes have fixed lengths (protocols.md 1.2); NT codes and 0x0280
 have a documented minimum and may grow (extra bytes are ignored)."""
 
+POSITION_CODES: Final = frozenset({CODE_POSITION_CM, CODE_POSITION_MM, CODE_NT_POSITION_MM})
+"""The codes of the hedgehog's own position fix."""
+
 _POSITION_FLAGS_AT = {
     CODE_POSITION_CM: struct.calcsize("<Ihhh"),
     CODE_POSITION_MM: struct.calcsize("<Iiii"),
@@ -529,6 +532,8 @@ class MarvelmindDecoder:
         self._buf = b""  # an incomplete candidate frame, starting with 0xFF
         self._timestamp_ms = True  # latest regular position frame's flag bit 1
         self._in_frame_run = True  # no byte skipped since the last frame (or the start)
+        self.skip_events: frozenset[int] = frozenset()
+        """Codes whose frames :meth:`feed_events` checks and counts but turns into no event."""
 
     @property
     def buffered(self) -> int:
@@ -608,8 +613,10 @@ class MarvelmindDecoder:
             try:
                 if t is None:
                     frames.append(spec.parse(code, payload, self._timestamp_ms))
-                elif (ev := spec.event(code, payload, self._timestamp_ms, t)) is not None:
-                    out.append(ev)
+                elif code not in self.skip_events:
+                    ev = spec.event(code, payload, self._timestamp_ms, t)
+                    if ev is not None:
+                        out.append(ev)
             except DecodeError:
                 stats.length_errors += 1
                 stats.skipped_bytes += 1

@@ -121,3 +121,31 @@ def test_packets_decode_to_the_events_of_their_messages() -> None:
 def test_the_fixture_decodes_alike_from_messages_and_from_packets() -> None:
     by_msg, _ = _both_ways([(r.t_usec * 1e-6, r.packet) for r in TlogReader(FIXTURE)])
     assert by_msg.counters.events["imu"] > 100 and by_msg.counters.events["baro"] > 10
+
+
+def _hedge_frames() -> list[bytes]:
+    from quadlocd.protocols import marvelmind as mm
+
+    pos = mm.encode_hedge_position_mm(1000, 1500, -2500, 1800, 0x02, 9)
+    beacons = mm.encode_beacon_positions_mm([(1, 0, 0, 4000), (2, 20000, 0, 4000), (3, 0, 20000, 4000)])
+    ranges = mm.encode_raw_distances(9, [(1, 5000), (2, 6000), (3, 7000)], 1000)
+    return [pos, ranges, beacons, pos, ranges, pos]
+
+
+def test_hedge_fixes_are_counted_but_not_decoded_once_the_beacons_are_known_unless_used() -> None:
+    from quadlocd.core.events import BeaconPositionsEvent, HedgePositionEvent, RangesEvent
+    from quadlocd.protocols.tlog import PAYLOAD_MARVELMIND
+
+    kinds = {}
+    for used in (True, False):
+        dec = RecordingDecoder(DecoderSettings(hedge_positions=used))
+        events = [e for k, frame in enumerate(_hedge_frames())  # one read per frame, as a port delivers them
+                  for e in dec.feed_device(100.0 + 0.01 * k, PAYLOAD_MARVELMIND, frame)]
+        kinds[used] = [type(e) for e in events]
+        assert dec.marvelmind.stats.frames == 6  # every frame checked and counted either way
+        assert dec.decode_errors()["marvelmind"] == 0
+    assert kinds[True] == [HedgePositionEvent, RangesEvent, BeaconPositionsEvent,
+                           HedgePositionEvent, RangesEvent, HedgePositionEvent]
+    # Not used: the fix before the beacon map still goes to the estimator (it aligns on it); from the
+    # read after the map on, fixes are not decoded into events.
+    assert kinds[False] == [HedgePositionEvent, RangesEvent, BeaconPositionsEvent, RangesEvent]
