@@ -172,8 +172,10 @@ class TlogStats:
 
     ``records``: records yielded (including unknown ids); ``unknown_ids``: of those, packets with a
     message id the ardupilotmega dialect does not know (CRC not checkable, ``msg`` None);
-    ``bad_crc``: packets skipped whole because their CRC (or decoding) failed; ``skipped_bytes``:
-    bytes not in any yielded record (garbage and bad-CRC packets; not the truncated tail);
+    ``bad_crc``: packets where a record was due (at the start or right after an accepted record)
+    whose CRC (or decoding) failed, skipped by their header length or up to the intact record
+    found inside them; ``skipped_bytes``: bytes not in any yielded record (garbage, bad-CRC
+    packets, records cut short mid-file, stamps out of the time window; not the truncated tail);
     ``truncated``: 1 if the file ends inside a record.
     """
 
@@ -186,6 +188,7 @@ class TlogStats:
 
 class _Kind(Enum):
     OK = auto()
+    JUMP = auto()  # CRC-checked, but stamped outside the time window of the last accepted record
     UNKNOWN_ID = auto()
     BAD_CRC = auto()
     NOT_A_RECORD = auto()
@@ -198,16 +201,20 @@ class TlogReader:
     A record is an 8-byte timestamp that is plausible (within 3 days of the last accepted one,
     as pymavlink's reader requires; for the first record, before 2100) followed by a MAVLink v1
     or v2 packet (v2 incompat flags 0, or 0x01 = signed with 13 signature bytes, which are not
-    verified) whose CRC checks against the ardupilotmega dialect.
+    verified) whose CRC checks against the ardupilotmega dialect. A CRC-checked record stamped
+    outside that window (but before 2100: a clock step of the recording host, or a damaged
+    earlier stamp) becomes the new time base when it is confirmed: a CRC-checked record stamped
+    within 3 days of it starts within one maximal record (288 bytes) after its start.
 
     Right after an accepted record, a packet with a bad CRC (or an unknown message id, whose
     CRC cannot be checked) is skipped (or kept) by its header length if another record starts
-    plausibly right after it or the file ends there. Anywhere else the reader scans forward
-    byte by byte for a CRC-checked record that is itself followed by a plausible record start
-    (or, once some record has been accepted, by the end of the file or a tail too short for a
-    record header). A file ending inside a
-    record (a tail that can be the start of one) ends the iteration cleanly. Timestamps are
-    returned as stored, in file order.
+    plausibly right after it or the file ends there, and no record the resynchronisation below
+    would take starts inside it. Anywhere else the reader scans forward byte by byte for a
+    CRC-checked record that is itself followed by a plausible record start (or, once some
+    record has been accepted, by the end of the file or a tail too short for a record header),
+    or confirmed by a later CRC-checked record within one maximal record. The file ending
+    inside a record (a tail that can be the start of one, with no record to resynchronise on
+    after its start) ends the iteration cleanly. Timestamps are returned as stored, in file order.
 
     The file is read in chunks with a bounded buffer; each iteration starts again from the
     beginning with fresh counters. :class:`InputError` is raised (naming the file) when it
@@ -309,10 +316,12 @@ class TlogReader:
         if avail < _TIME_LEN + 3:
             # Too short for a header: what there is may still start a (truncated) record.
             return (_Kind.INCOMPLETE if self._starts_record(i, avail, self._last_t) else _Kind.NOT_A_RECORD), 0, 0
-        # A whole header is there: _starts_record's checks written out, then the CRC.
+        # A whole header is there: _starts_record's checks written out, then the CRC. A stamp outside the
+        # window (before 2100) is a JUMP if the CRC checks, else not a record.
         (t_usec,) = _TIME.unpack_from(buf, i)
         ref = self._last_t
-        if not (t_usec < _UNIX_MAX_USEC if ref is None else ref - _WINDOW_USEC <= t_usec <= ref + _WINDOW_USEC):
+        jump = not (t_usec < _UNIX_MAX_USEC if ref is None else ref - _WINDOW_USEC <= t_usec <= ref + _WINDOW_USEC)
+        if jump and t_usec >= _UNIX_MAX_USEC:
             return _Kind.NOT_A_RECORD, 0, 0
         p = i + _TIME_LEN
         magic = buf[p]
@@ -328,15 +337,15 @@ class TlogReader:
         else:
             return _Kind.NOT_A_RECORD, 0, 0
         if avail < total:
-            return _Kind.INCOMPLETE, total, t_usec
+            return (_Kind.NOT_A_RECORD, 0, 0) if jump else (_Kind.INCOMPLETE, total, t_usec)
         msg_id = buf[p + 7] | buf[p + 8] << 8 | buf[p + 9] << 16 if magic == MAGIC_V2 else buf[p + 5]
         msg_type = _MAVLINK_MAP.get(msg_id)
         if msg_type is None:
-            return _Kind.UNKNOWN_ID, total, t_usec
+            return (_Kind.NOT_A_RECORD, 0, 0) if jump else (_Kind.UNKNOWN_ID, total, t_usec)
         crc = crc16_mcrf4xx(_CRC_EXTRA[msg_type.crc_extra], crc16_mcrf4xx(buf[p + 1 : body_end]))
         if crc != buf[body_end] | buf[body_end + 1] << 8:
-            return _Kind.BAD_CRC, total, t_usec
-        return _Kind.OK, total, t_usec
+            return (_Kind.NOT_A_RECORD, 0, 0) if jump else (_Kind.BAD_CRC, total, t_usec)
+        return (_Kind.JUMP if jump else _Kind.OK), total, t_usec
 
     def _followed_plausibly(self, pos: int, t_usec: int, allow_end: bool) -> bool:
         """Whether offset ``pos``, just after a record stamped ``t_usec``, starts another record.
@@ -349,6 +358,28 @@ class TlogReader:
             return allow_end
         return self._starts_record(pos - self._base, avail, t_usec)
 
+    def _candidates(self, p: int, end: int | None) -> Iterator[int]:
+        """File offsets ``q`` from ``p`` on, before ``end`` (None: the end of the file), where the byte
+        after 8 timestamp bytes is a MAVLink magic byte: the record candidates of a scan, in order.
+
+        The caller may read at ``q`` between candidates; the buffer is refilled from ``q + 1`` after.
+        """
+        while end is None or p < end:
+            avail = self._ensure(p, _LOOKAHEAD)
+            if avail < _TIME_LEN + 3:
+                return
+            buf_end = self._base + len(self._buf)
+            stop = buf_end if end is None else min(buf_end, end + _TIME_LEN)
+            found = _MARKERS.search(self._buf, p - self._base + _TIME_LEN, stop - self._base)
+            if found is None:
+                if self._eof or stop < buf_end:
+                    return
+                p = buf_end - _TIME_LEN
+                continue
+            q = self._base + found.start() - _TIME_LEN
+            yield q
+            p = q + 1
+
     def _confirmed_later(self, start: int, pos: int, t_usec: int) -> bool:
         """Whether a CRC-checked record stamped within the window of ``t_usec`` starts between ``pos`` (the
         end of a candidate that began at ``start``) and one maximal record after ``start``: garbage may
@@ -356,48 +387,25 @@ class TlogReader:
         saved = self._last_t
         self._last_t = t_usec  # _classify judges timestamps against the last accepted record
         try:
-            end = start + _MAX_RECORD
-            p = pos
-            while p < end:
-                avail = self._ensure(p, _LOOKAHEAD)
-                if avail < _TIME_LEN + 3:
-                    return False
-                found = _MARKERS.search(self._buf, p - self._base + _TIME_LEN, end - self._base + _TIME_LEN)
-                if found is None:
-                    return False
-                q = self._base + found.start() - _TIME_LEN
-                if q >= end:
-                    return False
-                if self._classify(q)[0] is _Kind.OK:
-                    return True
-                p = q + 1
-            return False
+            return any(self._classify(q)[0] is _Kind.OK for q in self._candidates(pos, start + _MAX_RECORD))
         finally:
             self._last_t = saved
 
-    def _scan(self, pos: int) -> int | None:
-        """File offset of the next record after ``pos`` to resynchronise on, or None at the end.
+    def _scan(self, pos: int, end: int | None = None) -> int | None:
+        """File offset of the next record after ``pos`` (and before ``end``, None: anywhere) to
+        resynchronise on, or None if there is none.
 
         The candidate's CRC must check and the next record must start right after it (or, once a
-        record has been accepted, the file may end there).
+        record has been accepted, the file may end there), or a later CRC-checked record confirm it
+        (:meth:`_confirmed_later`; the only way for a candidate outside the time window).
         """
-        p = pos + 1
-        while True:
-            avail = self._ensure(p, _LOOKAHEAD)
-            if avail < _TIME_LEN + 3:
-                return None
-            found = _MARKERS.search(self._buf, p - self._base + _TIME_LEN)
-            if found is None:
-                if self._eof:
-                    return None
-                p = self._base + len(self._buf) - _TIME_LEN
-                continue
-            q = self._base + found.start() - _TIME_LEN
+        for q in self._candidates(pos + 1, end):
             kind, total, t_usec = self._classify(q)
-            if kind is _Kind.OK and (self._followed_plausibly(q + total, t_usec, self._last_t is not None)
-                                     or self._confirmed_later(q, q + total, t_usec)):
+            if kind is _Kind.OK and self._followed_plausibly(q + total, t_usec, self._last_t is not None):
                 return q
-            p = q + 1
+            if (kind is _Kind.OK or kind is _Kind.JUMP) and self._confirmed_later(q, q + total, t_usec):
+                return q
+        return None
 
     # -- records ----------------------------------------------------------------------------
 
@@ -465,6 +473,8 @@ class TlogReader:
             if self._ensure(pos, 1) <= 0:
                 return
             kind, total, t_usec = self._classify(pos)
+            if kind is _Kind.JUMP and self._confirmed_later(pos, pos + total, t_usec):
+                kind = _Kind.OK  # a clock step (or a damaged earlier stamp): the new time base
             if kind is _Kind.OK:
                 try:
                     record = self._record(pos, total, t_usec, decode=True)
@@ -476,11 +486,22 @@ class TlogReader:
                     pos += total
                     yield record
                     continue
-            if kind is _Kind.INCOMPLETE:
-                stats.truncated = 1
-                return
-            if kind is not _Kind.NOT_A_RECORD and self._followed_plausibly(pos + total, t_usec, True):
-                if kind is _Kind.UNKNOWN_ID:
+            if kind is _Kind.INCOMPLETE:  # the file ends inside this record, unless a record follows after all
+                found = self._scan(pos)
+                if found is None:
+                    stats.truncated = 1
+                    return
+                stats.skipped_bytes += found - pos
+                pos = found
+                continue
+            if (kind is _Kind.BAD_CRC or kind is _Kind.UNKNOWN_ID) \
+                    and self._followed_plausibly(pos + total, t_usec, True):
+                inner = self._scan(pos, pos + total)  # a damaged length must not hide a record
+                if inner is not None:
+                    stats.bad_crc += int(kind is _Kind.BAD_CRC)
+                    stats.skipped_bytes += inner - pos
+                    pos = inner
+                elif kind is _Kind.UNKNOWN_ID:
                     stats.records += 1
                     stats.unknown_ids += 1
                     self._last_t = t_usec

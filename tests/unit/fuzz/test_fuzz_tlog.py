@@ -6,7 +6,8 @@ the file truncated. Independent truth: the records as written, and which of them
 touched. The reader may raise nothing but :class:`InputError`, must yield only records that were
 written, in file order, and must yield every record the damage left intact wherever the
 documented resynchronisation can find it (a record is accepted after damage when the next
-record follows it, or the file ends there once some record has been read).
+record follows it, or the file ends there once some record has been read; a record stamped more
+than 3 days from the last one read when the next record follows it stamped within 3 days of it).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ CLASSES = [mavlink2.MAVLink_heartbeat_message, mavlink2.MAVLink_raw_imu_message,
            mavlink2.MAVLink_highres_imu_message, mavlink2.MAVLink_vision_position_estimate_message,
            mavlink2.MAVLink_vision_speed_estimate_message, mavlink2.MAVLink_command_long_message]
 UNIX_2000_US, UNIX_2090_US = 946_684_800_000_000, 3_786_912_000_000_000
+WINDOW_US = 3 * 86_400_000_000  # the reader's time window (docs/recording-format.md), µs
 
 
 def message(cls: Any, payload: bytes) -> Any:
@@ -181,24 +183,43 @@ def test_damaged_recordings_yield_only_written_records_in_order(
 
 
 def must_be_found(dmg: Damaged, records: list[tuple[int, bytes]], garbage: dict[int, bytes]) -> list[int]:
-    """The intact records the documented rules guarantee (garbage only, no other damage).
+    """The intact records the documented rules guarantee (garbage only, no other damage; clock steps allowed).
 
-    Reading on from a record, the next one is taken as it is. After garbage the reader resynchronises:
-    a record it finds is taken when a record starts right after it (a truncated one will do) or, once
-    some record was taken, when the file ends there. (It may take more: a later record within one
-    maximal record also confirms it.)
+    Reading on from a record, the next one is taken as it is if stamped within 3 days of the last one
+    taken. After garbage the reader resynchronises: a record it finds is taken when a record stamped
+    within 3 days of it starts right after it (a truncated one will do) or, once some record was taken,
+    when the file ends there. A record stamped more than 3 days from the last one taken (a clock step)
+    is taken when the next record follows it whole, stamped within 3 days of it. (The reader may take
+    more: a later record within one maximal record also confirms one.)
     """
     n, end = len(records), len(dmg.data)
-    resync, taken, out = False, False, []
+    resync, last, out = False, None, []
     for k in range(n):
         if not dmg.intact[k]:
             break
+        t = records[k][0]
         resync = resync or k in garbage
         stop = dmg.offsets[k] + 8 + len(records[k][1])
-        followed = k + 1 < n and k + 1 not in garbage and dmg.offsets[k + 1] < end
-        if not resync or followed or (taken and stop == end):
+        close = k + 1 < n and k + 1 not in garbage and abs(records[k + 1][0] - t) <= WINDOW_US
+        if last is not None and abs(t - last) > WINDOW_US:
+            taken = close and dmg.intact[k + 1]
+        else:
+            taken = not resync or (close and dmg.offsets[k + 1] < end) or (last is not None and stop == end)
+        if taken:
             out.append(k)
-            resync, taken = False, True
+            resync, last = False, t
+        else:
+            resync = True
+    return out
+
+
+def restamp(records: list[tuple[int, bytes]], bases: dict[int, int]) -> list[tuple[int, bytes]]:
+    """``records`` with the host clock set to ``bases[k]`` (UNIX µs) at record k: steps either way."""
+    out, shift = [], 0
+    for k, (stamp, packet) in enumerate(records):
+        if k in bases:
+            shift = bases[k] - stamp
+        out.append(((stamp + shift) & ~3, packet))
     return out
 
 
@@ -219,6 +240,29 @@ def test_garbage_between_records_loses_no_record_it_can_confirm(
 
 
 @settings(FUZZ)
+@given(record_lists, starts, steps_us, st.dictionaries(st.integers(1, 11), starts, max_size=3),
+       st.dictionaries(st.integers(1, 12), junk, max_size=2), st.integers(0, 400), chunk_sizes)
+def test_clock_steps_lose_no_record_they_can_confirm(
+    tmp_path_factory: pytest.TempPathFactory, spec_list: list[Spec], t0: int, steps: list[int],
+    bases: dict[int, int], garbage: dict[int, bytes], truncate: int, chunk_size: int,
+) -> None:
+    """The recording host's clock set anywhere in 2000-2090 before some records (NTP or RTC steps,
+    forward or back), garbage between records, the file truncated."""
+    records = restamp(write_records(spec_list, t0, steps), bases)
+    dmg = damage(records, garbage, {}, {}, truncate)
+    result = read(tmp_path_factory.mktemp("t"), dmg.data, chunk_size)
+    got = [] if result is None else [(r.t_usec, r.packet) for r in result[0]]
+    found = must_be_found(dmg, records, garbage)
+    assert [k for k in found if records[k] not in got] == []
+    it = iter(records)
+    assert all(any(r == written for written in it) for r in got)
+    if result is not None and not garbage and truncate == 0:  # what is not read is counted as skipped
+        s = result[1].stats
+        assert (s.bad_crc, s.truncated) == (0, 0)
+        assert s.skipped_bytes == len(dmg.data) - sum(8 + len(p) for _, p in got)
+
+
+@settings(FUZZ)
 @given(record_lists, starts, steps_us, st.dictionaries(st.integers(0, 11), st.integers(0, 1 << 20), max_size=4),
        chunk_sizes)
 def test_records_around_bad_packets_are_kept(
@@ -227,7 +271,7 @@ def test_records_around_bad_packets_are_kept(
 ) -> None:
     """A packet whose payload or CRC is damaged costs that record alone, wherever it is.
 
-    (Damage to a header can cost more: see test_damaged_header_can_hide_intact_records.)
+    (A damaged header costs that record alone too: see test_damaged_header_hides_no_intact_record.)
     """
     records = write_records(spec_list, t0, steps)
     dmg = damage(records, {}, flips, {}, 0, payload_only=True)
@@ -238,7 +282,7 @@ def test_records_around_bad_packets_are_kept(
         assert result[1].stats.bad_crc == dmg.intact.count(False)
 
 
-# --- bugs the fuzz found (strict xfail: the marker must go with the fix) -----------------------
+# --- bugs the fuzz found, fixed -----------------------------------------------------------------
 
 T0 = 1_700_000_000_000_000  # UNIX µs, 2023-11-14
 DAY_US = 86_400_000_000
@@ -253,12 +297,13 @@ def _write(tmp_path: Path, stamped: list[tuple[int, Any]]) -> tuple[Path, list[t
     return path, records
 
 
-def _packets(path: Path) -> list[bytes]:
-    return [r.packet for r in TlogReader(path)]
+def _packets(path: Path) -> tuple[list[bytes], tuple[int, int, int]]:
+    """The packets read from ``path``, and the damage counted: (bad_crc, skipped_bytes, truncated)."""
+    reader = TlogReader(path)
+    packets = [r.packet for r in reader]
+    return packets, (reader.stats.bad_crc, reader.stats.skipped_bytes, reader.stats.truncated)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG tlog.py: records more than 3 days after the last accepted one are "
-                   "skipped as garbage for the rest of the file (pymavlink reads them)")
 @pytest.mark.parametrize("case", ["clock step forward", "first timestamp damaged"])
 def test_a_timestamp_jump_does_not_lose_the_rest_of_the_file(tmp_path: Path, case: str) -> None:
     from pymavlink import mavutil
@@ -275,25 +320,33 @@ def test_a_timestamp_jump_does_not_lose_the_rest_of_the_file(tmp_path: Path, cas
     while (msg := log.recv_match()) is not None:
         theirs.append(msg.get_msgbuf())
     assert theirs == [p for _, p in records]  # pymavlink reads all six
-    assert _packets(path) == [p for _, p in records]  # TlogReader: 3, or 1
+    assert _packets(path) == ([p for _, p in records], (0, 0, 0))  # (the bug: 3, or 1)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG tlog.py: a record cut short whose header claims more bytes than the "
-                   "file has left ends the iteration as 'truncated', dropping the intact records after it")
-def test_record_cut_short_near_the_end_hides_the_records_after_it(tmp_path: Path) -> None:
+def test_a_lone_record_far_off_in_time_is_skipped(tmp_path: Path) -> None:
+    """A stamp damaged 4 days ahead (or back), the next record not confirming it: garbage, counted."""
+    path, records = _write(tmp_path, [(T0 + 1000 * k, mv.build_heartbeat_companion()) for k in range(5)])
+    data = bytearray(path.read_bytes())
+    size = 8 + len(records[0][1])
+    for k, sign in ((1, 1), (3, -1)):
+        data[k * size : k * size + 8] = struct.pack(">Q", records[k][0] + sign * 4 * DAY_US)
+    path.write_bytes(data)
+    assert _packets(path) == ([records[k][1] for k in (0, 2, 4)], (0, 2 * size, 0))
+
+
+def test_a_record_cut_short_hides_no_record_after_it(tmp_path: Path) -> None:
     msgs = [mv.build_heartbeat_companion(), tunnel_messages_for_serial(bytes(range(1, 120)))[0],
             mv.build_heartbeat_companion(), mv.build_heartbeat_companion()]
     path, records = _write(tmp_path, [(T0 + 1000 * k, m) for k, m in enumerate(msgs)])
     data = path.read_bytes()
     start = 8 + len(records[0][1])
     path.write_bytes(data[: start + 30] + data[start + 8 + len(records[1][1]) :])  # record 1 keeps 30 bytes
-    assert _packets(path) == [records[0][1], records[2][1], records[3][1]]  # TlogReader: record 0 only
+    # its header claims more bytes than the file has left: skipped, not a truncated end (the bug: record 0 only)
+    assert _packets(path) == ([records[0][1], records[2][1], records[3][1]], (0, 30, 0))
 
 
-@pytest.mark.xfail(strict=True, reason="BUG tlog.py: a bad-CRC candidate is skipped by the length its (damaged) "
-                   "header claims whenever a record starts there, jumping over intact records")
 @pytest.mark.parametrize("case", ["length byte flipped", "record cut short"])
-def test_damaged_header_can_hide_intact_records(tmp_path: Path, case: str) -> None:
+def test_damaged_header_hides_no_intact_record(tmp_path: Path, case: str) -> None:
     if case == "length byte flipped":
         # record 1: a 21-byte HEARTBEAT whose length 1 becomes 0x21, so its header claims 53 bytes;
         # record 2 is 32 bytes long, so record 3 starts exactly there and "confirms" the skip
@@ -315,4 +368,6 @@ def test_damaged_header_can_hide_intact_records(tmp_path: Path, case: str) -> No
         assert size == 21
         del data[size + 5 : 2 * size]
     path.write_bytes(data)
-    assert _packets(path) == [p for k, (_, p) in enumerate(records) if k != 1]
+    # one bad packet where record 1 was due, skipped up to record 2 (21 bytes, or the 5 left of it)
+    skipped = 21 if case == "length byte flipped" else 5
+    assert _packets(path) == ([p for k, (_, p) in enumerate(records) if k != 1], (1, skipped, 0))

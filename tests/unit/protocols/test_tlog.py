@@ -339,6 +339,23 @@ def test_unknown_id_followed_by_garbage_is_not_trusted(tmp_path: Path) -> None:
     assert reader.stats.skipped_bytes == len(unknown) + len(garbage)
 
 
+def test_unknown_id_whose_length_covers_a_record_is_not_trusted(tmp_path: Path) -> None:
+    """An unknown id whose length byte claims the next record too (a record does start where it says it
+    ends) is skipped up to that record rather than kept with it inside."""
+    records = clean_records(1)
+    chunks = _concat(records)
+    unknown = bytearray(struct.pack(">Q", records[0][0]) + v2_unknown(0x0F0F0F, b"\x05" * 6))
+    unknown[8 + 1] += len(chunks[1])  # the length byte (6 + 49 bytes: still one byte)
+    chunks[1:1] = [bytes(unknown)]
+    path = tmp_path / "u.tlog"
+    path.write_bytes(b"".join(chunks))
+    for chunk_size in (1, 1 << 16):
+        got, reader = read_all(path, chunk_size)
+        assert [r.packet for r in got] == [p for _, p in records]
+        assert (reader.stats.unknown_ids, reader.stats.bad_crc) == (0, 0)
+        assert reader.stats.skipped_bytes == len(unknown)
+
+
 def test_input_errors(tmp_path: Path) -> None:
     missing = tmp_path / "missing.tlog"
     with pytest.raises(InputError, match=r"missing\.tlog"):
