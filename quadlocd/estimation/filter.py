@@ -13,7 +13,9 @@ When to fuse (this module) is kept apart from how (``measurements``, ``kalman``)
   (its norm and dip start the disturbance check, which then follows their medians over the
   flight: the alignment spot may be near steel), position from the
   first ultrasonic fix (waiting up to ``align_position_wait_s`` for one). Every strategy starts
-  from that fix; only ``full`` fuses ultrasonic data afterwards.
+  from that fix; only ``full`` fuses ultrasonic data afterwards. Never still but with fixes (a
+  restart in flight): after ``align_in_flight_s``, the velocity from the fixes' track, tilt sigma
+  5 deg; with neither, after 30 s.
 - **Propagation** at every IMU sample; aiding measurements are fused at their own time
   (the state is propagated to it with the latest IMU sample first).
 - **Heading** from the magnetometer (or, with ``heading_source = ahrs``, from the AHRS that fuses
@@ -206,6 +208,7 @@ class Estimator:
         self._mag_recent: deque[tuple[float, Array]] = deque(maxlen=50)
         self._attitude_yaw: float | None = None
         self._last_fix: tuple[float, Array] | None = None
+        self._recent_fixes: deque[tuple[float, Array]] = deque(maxlen=256)
         self._field_norm: float | None = None
         self._field_dip: float | None = None
         self._field_samples: deque[tuple[float, float]] = deque(maxlen=600)
@@ -281,7 +284,10 @@ class Estimator:
         since = self._still.still_since
         still_long = since is not None and t - since >= p.align_min_s
         waited = t - self._aligning_since
-        if not still_long and waited < 30.0:
+        # A restart in flight (the daemon restarted, a long IMU gap) cannot wait for stillness: with
+        # ultrasonic fixes coming in, initialise after ``align_in_flight_s`` from the fixes' track.
+        in_flight = not still_long and self._last_fix is not None and waited >= p.align_in_flight_s
+        if not still_long and waited < 30.0 and not in_flight:
             return False
         if self._last_fix is None and waited < p.align_position_wait_s and self._expect_position():
             return False
@@ -300,8 +306,17 @@ class Estimator:
         else:
             sp = p.unknown_position_sigma_m
         P[DP, DP] = np.eye(3) * sp**2
-        P[DV, DV] = np.eye(3) * (p.init_sigma_velocity_mps if still_long else 1.0) ** 2
-        P[PSI, PSI] = np.diag([p.init_sigma_attitude_rad**2, p.init_sigma_attitude_rad**2, sigma_yaw**2])
+        sigma_v, sigma_tilt = p.init_sigma_velocity_mps, p.init_sigma_attitude_rad
+        if not still_long:
+            # Moving: the mean specific force holds the manoeuvre's acceleration too (a tilt error of a
+            # few degrees); the velocity comes from the track of the recent fixes, if there is one.
+            sigma_tilt = max(sigma_tilt, math.radians(5.0))
+            track = self._fix_velocity(t)
+            sigma_v = 1.0 if track is None else 0.3
+            if track is not None:
+                st.v_n = track
+        P[DV, DV] = np.eye(3) * sigma_v**2
+        P[PSI, PSI] = np.diag([sigma_tilt**2, sigma_tilt**2, sigma_yaw**2])
         P[BG, BG] = np.eye(3) * p.init_sigma_gyro_bias_radps**2
         P[BA, BA] = np.eye(3) * p.init_sigma_accel_bias_mps2**2
         self.state, self.P, self.t = st, P, t
@@ -719,6 +734,18 @@ class Estimator:
 
     def _note_fix(self, t: float, p_antenna_n: Array) -> None:
         self._last_fix = (t, p_antenna_n)
+        if not self.initialised:
+            self._recent_fixes.append((t, p_antenna_n))
+
+    def _fix_velocity(self, t: float, window_s: float = 0.5) -> Array | None:
+        """NED velocity (m/s): least-squares slope of the fixes of the last ``window_s`` before ``t``, or None."""
+        fixes = [(tf, pf) for tf, pf in self._recent_fixes if t - window_s <= tf <= t]
+        if len(fixes) < 5 or fixes[-1][0] - fixes[0][0] < 0.5 * window_s:
+            return None
+        ts = np.array([tf for tf, _ in fixes])
+        ps = np.array([pf for _, pf in fixes])
+        dt = ts - ts.mean()
+        return np.asarray((dt @ (ps - ps.mean(axis=0))) / float(dt @ dt), dtype=float)
 
     def _ranges(self, ev: RangesEvent) -> list[Output]:
         self._seen_marvelmind = True

@@ -148,6 +148,9 @@ class EstimatorParams:
     still_gyro_std_radps: float = math.radians(0.5)
     align_min_s: float = 2.0
     align_position_wait_s: float = 10.0
+    align_in_flight_s: float = 3.0
+    """Without stillness but with ultrasonic fixes (a restart in flight), initialise after this long, s
+    (without fixes, after 30 s)."""
     max_imu_gap_s: float = 0.5
     covariance_period_s: float = 0.02
     """IMU steps of the covariance are gathered over about this long and taken as one (and at each
