@@ -373,7 +373,7 @@ class EstimatorConfig(Section):
     """A heading is refused when |m| differs from the field at alignment by more than this fraction."""
     mag_dip_tolerance_deg: Annotated[float, _in_range(0.1, 90.0)] = 8.0
     """A heading is refused when the dip differs from the one at alignment by more, degrees."""
-    velocity_update_hz: Positive = 20.0
+    velocity_update_hz: Positive = 10.0
     """Rate of the 3D velocity update (mean flow speed of each interval), Hz."""
     forward_sigma_mps: Positive = 0.3
     """Forward-velocity noise sigma_vf, m/s (paper: 0.3)."""

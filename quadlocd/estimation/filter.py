@@ -93,6 +93,8 @@ Output = NavSolution | AidStatus
 _ZUPT_PERIOD_S = 0.1
 _FLOW_MAX_AGE_S = 0.25
 _MIN_RANGES = 3
+_EXTRAPOLATE_MAX_S = 0.05
+"""Aiding measurements up to this long after the latest IMU sample compare with an extrapolated state."""
 
 
 @dataclass
@@ -472,6 +474,26 @@ class Estimator:
             self._flush_covariance()
         return True
 
+    def _state_at(self, t: float) -> NominalState | None:
+        """The nominal state at an aiding measurement's time ``t``, or None if there is none to compare with.
+
+        Within ``_EXTRAPOLATE_MAX_S`` of the latest IMU sample the position is carried forward with
+        the velocity (``p + v (t - t_imu)``: the acceleration over 20 ms moves it well under a
+        millimetre) and the update corrects the state at the IMU sample, whose covariance is
+        flushed; no extra strapdown and covariance step splits the IMU interval. Further off (a
+        stalled IMU stream), the state is propagated to ``t`` with the latest IMU sample.
+        """
+        if self.t is None or self._last_imu is None:
+            return None
+        dt = t - self.t
+        if dt > _EXTRAPOLATE_MAX_S:
+            return self.state if self._advance_to(t) else None
+        self._flush_covariance()
+        st = self.state
+        if dt <= 0.0:
+            return st
+        return NominalState(st.p_n + st.v_n * dt, st.v_n, st.q_nb, st.b_g, st.b_a)
+
     def _flush_covariance(self) -> None:
         """Apply the gathered covariance steps: P then holds at ``self.t``."""
         if self._cov.pending_s:
@@ -633,13 +655,14 @@ class Estimator:
             self._alpha = self._height_change.update(ev.t, ev.pressure_pa)
         if not (self.initialised and self.p.strategy.position_updates and self.p.baro_height_update):
             return []
-        if not self._advance_to(ev.t):
+        at = self._state_at(ev.t)
+        if at is None:
             return []
         h = baro_height_m(ev.pressure_pa)
         # The offset between barometric and NED height drifts with the weather and the HVAC: learn it
         # slowly while the ultrasonic height is good, hold it otherwise.
         if self.mode is Mode.AIDED and self.P[2, 2] < self.p.baro_learn_sigma_m**2:
-            sample = h + float(self.state.p_n[2])
+            sample = h + float(at.p_n[2])
             if self._baro_offset is None or self._baro_offset_t is None:
                 self._baro_offset = sample
             else:
@@ -649,7 +672,7 @@ class Estimator:
         if self._baro_offset is None or ev.t < self._next_baro_t:
             return []
         self._next_baro_t = ev.t + 1.0 / self.p.baro_update_hz
-        m = baro_height(self.state, h, self._baro_offset, self.p.baro_sigma_m)
+        m = baro_height(at, h, self._baro_offset, self.p.baro_sigma_m)
         return [self._fuse_sequential(Source.BARO, "height", ev.t, m, [self.p.velocity_gate_sigma])]
 
     def _flow_calibration(self) -> FlowCalibration | None:
@@ -766,11 +789,14 @@ class Estimator:
                 self._fix_consistent = len(known) > _MIN_RANGES and mlat.residual_rms_m < 2.0 * self.p.range_sigma_m
         if not self.initialised or not self.p.strategy.position_updates or ev.t < self._next_position_t:
             return []
-        if self.p.position_source is PositionSource.HEDGEHOG or not known or not self._advance_to(ev.t):
+        if self.p.position_source is PositionSource.HEDGEHOG or not known:
+            return []
+        at = self._state_at(ev.t)
+        if at is None:
             return []
         self._next_position_t = ev.t + 1.0 / self.p.position_update_hz
         if returning and self.p.strategy.position_updates and mlat is not None and mlat.ok and self._fix_consistent \
-                and self._far_from(mlat.p_n, mlat.cov):
+                and self._far_from(at, mlat.p_n, mlat.cov):
             # Re-acquisition after an outage: the dead-reckoned estimate is outside what the returning,
             # self-consistent fix allows: jump to it (reset_counter says so) rather than reject it.
             self._reposition(ev.t, mlat.p_n)
@@ -779,10 +805,10 @@ class Estimator:
             if mlat is None or not mlat.ok:
                 return []
             cov = mlat.cov + np.eye(3) * self.p.position_sigma_m**2
-            m = position(self.state, mlat.p_n, self._antenna, cov)
+            m = position(at, mlat.p_n, self._antenna, cov)
             return self._position_status(ev.t, self._fuse_batch(Source.MARVELMIND, "position", ev.t, m,
                                                                 self._pos_gate))
-        m = beacon_ranges(self.state, [d for _, d in known], self._beacon_matrix(known), self._antenna,
+        m = beacon_ranges(at, [d for _, d in known], self._beacon_matrix(known), self._antenna,
                           self.p.range_sigma_m)
         # Most consistent first: each accepted range sharpens the gate for the next (NLoS outliers last).
         m = m.select(np.argsort(np.abs(m.z), kind="stable"))
@@ -807,10 +833,11 @@ class Estimator:
         self._note_fix(ev.t, p_n)
         if not self.initialised or not self.p.strategy.position_updates:
             return []
-        if ev.t < self._next_position_t or not self._advance_to(ev.t):
+        at = None if ev.t < self._next_position_t else self._state_at(ev.t)
+        if at is None:
             return []
         self._next_position_t = ev.t + 1.0 / self.p.position_update_hz
-        m = position(self.state, p_n, self._antenna, np.eye(3) * self.p.position_sigma_m**2)
+        m = position(at, p_n, self._antenna, np.eye(3) * self.p.position_sigma_m**2)
         return self._position_status(ev.t, self._fuse_batch(Source.MARVELMIND, "position", ev.t, m, self._pos_gate))
 
     def _position_status(self, t: float, status: AidStatus) -> list[Output]:
@@ -853,9 +880,9 @@ class Estimator:
                 self._reposition(t, self._last_fix[1])
         return [status]
 
-    def _far_from(self, p_antenna_n: Array, cov: Array) -> bool:
-        """Whether a fix lies outside the position gate of the filter's antenna position."""
-        d = self.state.p_n + dcm_from_quat(self.state.q_nb) @ self._antenna - p_antenna_n
+    def _far_from(self, at: NominalState, p_antenna_n: Array, cov: Array) -> bool:
+        """Whether a fix lies outside the position gate of the antenna position of ``at`` (the state at the fix)."""
+        d = at.p_n + dcm_from_quat(at.q_nb) @ self._antenna - p_antenna_n
         S = self.P[DP, DP] + cov + np.eye(3) * self.p.position_sigma_m**2
         return float(d @ np.linalg.solve(S, d)) > self._pos_gate
 

@@ -54,11 +54,14 @@ class CourseHeadingCheck:
 
     def __init__(self, params: HeadingCheckParams | None = None) -> None:
         self.p = params or HeadingCheckParams()
-        self._samples: deque[tuple[float, float, float, float]] = deque()  # (t, delta, speed, v_tube)
+        self._samples: deque[tuple[float, float, float, float, bool]] = deque()  # (t, delta, speed, v_tube, far)
+        self._far = 0
+        """Samples with |delta| > min_error - spread: a reset needs ``agree`` of them (a cheap necessary test)."""
 
     def clear(self) -> None:
         """Forget the evidence (not aided, or after a reset)."""
         self._samples.clear()
+        self._far = 0
 
     def update(self, t: float, v_n: float, v_e: float, tube_heading_rad: float, sigma_yaw_rad: float,
                v_tube_mps: float) -> float | None:
@@ -67,15 +70,21 @@ class CourseHeadingCheck:
         p = self.p
         samples = self._samples
         while samples and samples[0][0] < t - p.window_s:
-            samples.popleft()
+            self._far -= samples.popleft()[4]
         speed = math.hypot(v_n, v_e)
         if speed < p.min_speed_mps or not math.isfinite(v_tube_mps):
             return None
-        samples.append((t, math.remainder(math.atan2(v_e, v_n) - tube_heading_rad, math.tau), speed, v_tube_mps))
+        d = math.remainder(math.atan2(v_e, v_n) - tube_heading_rad, math.tau)
+        far = abs(d) > p.min_error_rad - p.spread_rad
+        samples.append((t, d, speed, v_tube_mps, far))
+        self._far += far
         if len(samples) < p.min_samples or t - samples[0][0] < 0.8 * p.window_s:
             return None
+        # Samples within spread of a median beyond min_error are beyond min_error - spread themselves.
+        if self._far < p.agree * len(samples):
+            return None
         ref = samples[0][1]
-        rel = [math.remainder(d - ref, math.tau) for _, d, _, _ in samples]
+        rel = [math.remainder(x - ref, math.tau) for _, x, _, _, _ in samples]
         med = statistics.median(rel)
         delta = math.remainder(ref + med, math.tau)
         if abs(delta) <= max(p.min_error_rad, p.n_sigma * sigma_yaw_rad):
@@ -85,5 +94,5 @@ class CourseHeadingCheck:
         share = sum(s[3] for s in samples) / sum(s[2] for s in samples)
         if not (1.0 + math.cos(delta)) / 2.0 + p.margin < share < 1.5:
             return None
-        samples.clear()
+        self.clear()
         return delta

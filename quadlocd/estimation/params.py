@@ -112,7 +112,7 @@ class EstimatorParams:
     """Reject a heading when |m| differs from the aligned field norm by more than this fraction."""
     mag_dip_tolerance_rad: float = math.radians(8.0)
     # Velocity.
-    velocity_update_hz: float = 20.0
+    velocity_update_hz: float = 10.0
     sigma_lateral_mps: float = 0.2
     nhc_while_aided: bool = False
     aided_lateral_sigma_mps: float = 0.25
