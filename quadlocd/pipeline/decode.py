@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Final
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -38,9 +40,11 @@ from quadlocd.protocols import mavlink
 from quadlocd.protocols.marvelmind import POSITION_CODES, MarvelmindDecoder
 from quadlocd.protocols.sfm3000 import Sfm3000Decoder
 from quadlocd.protocols.tlog import (
+    MAGIC_V2,
     PAYLOAD_MARVELMIND,
     PAYLOAD_SFM3000,
     TUNNEL_ID,
+    TUNNEL_MAX_PAYLOAD,
     packet_fields,
     packet_header,
     untunnel,
@@ -57,8 +61,22 @@ PACKET_IDS: frozenset[int] = frozenset([TUNNEL_ID] + [
 """Ids of the messages the decoder reads: replay has the tlog reader leave them raw for
 :meth:`RecordingDecoder.feed_packet` (all of plain types: :func:`~quadlocd.protocols.tlog.packet_fields` reads them)."""
 
+_MAV2_HEADER = 10
+_TUNNEL_DATA = _MAV2_HEADER + 5
+"""Offset of the payload bytes in a MAVLink 2 TUNNEL packet (header, payload_type, targets, payload_length)."""
+
+
+def _truncated_tunnel_data(packet: bytes, length: int) -> bytes:
+    """The first ``length`` payload bytes of a MAVLink 2 TUNNEL packet whose payload (at least its 5 field
+    bytes) ends before them: the trailing zero bytes MAVLink 2 dropped put back."""
+    data = packet[_TUNNEL_DATA : _MAV2_HEADER + packet[1]]
+    return data + bytes(length - len(data))
+
+
 REBOOT_BACKSTEP_S = 1.0
 """A boot clock stepping back by more than this (s) is a flight-controller reboot."""
+
+_MARVELMIND: Final = Source.MARVELMIND  # a global is found faster than an enum member
 
 
 @dataclass(frozen=True)
@@ -100,6 +118,19 @@ class RecordingDecoder:
         self._last_mag: tuple[float, ...] | None = None
         self._last_pressure: float | None = None
         self._last_press_abs: float | None = None  # SCALED_PRESSURE.press_abs (hPa) of the last baro event
+        ids = (settings.system_id, settings.component_id)
+        own = bytes(ids) + TUNNEL_ID.to_bytes(3, "little") if all(0 <= k <= 0xFF for k in ids) else None
+        self._own_devices: dict[bytes, Callable[[float, bytes], list[SensorEvent]]] = {} if own is None else {
+            own + PAYLOAD_MARVELMIND.to_bytes(2, "little"): self._marvelmind_bytes,
+            own + PAYLOAD_SFM3000.to_bytes(2, "little"): self._sfm3000_read,
+        }
+        """Bytes 5-11 of our own MAVLink 2 TUNNEL packets of each device (sender ids, message id, payload_type)."""
+        handler = Callable[[float, mavlink.MavMessage, str], list[SensorEvent]]
+        self._fc_handlers: dict[str, handler] = {
+            "TIMESYNC": self._timesync, **dict.fromkeys(IMU_PRIORITY, self._imu), "SCALED_PRESSURE": self._baro,
+            "ATTITUDE": self._attitude, "SYSTEM_TIME": self._system_time,
+        }
+        """What the decoder does with each type of the FC's messages."""
 
     def _own(self, msg: mavlink.MavMessage) -> bool:
         return bool(msg.get_srcSystem() == self.settings.system_id
@@ -117,6 +148,16 @@ class RecordingDecoder:
     def feed_packet(self, arrival_s: float, packet: bytes) -> list[SensorEvent] | None:
         """Decode a recorded packet left undecoded by the tlog reader (replay's fast path): what :meth:`feed`
         gives for its message, read straight from the bytes; None for a type not in :data:`PACKET_IDS`."""
+        if packet[0] == MAGIC_V2:
+            # Our own device reads, the bulk of a recording: the payload taken straight from the packet when
+            # it is all there (MAVLink 2 drops trailing zero bytes) and valid; anything else as below.
+            device = self._own_devices.get(packet[5:12])
+            if device is not None:
+                n = packet[1]
+                if n >= 5 and (length := packet[14]) <= TUNNEL_MAX_PAYLOAD:
+                    data = packet[_TUNNEL_DATA : _TUNNEL_DATA + length] if length + 5 <= n \
+                        else _truncated_tunnel_data(packet, length)
+                    return device(arrival_s, data)
         msg_id, system_id, component_id = packet_header(packet)
         own = system_id == self.settings.system_id and component_id == self.settings.component_id
         if msg_id == TUNNEL_ID:
@@ -142,22 +183,24 @@ class RecordingDecoder:
         return []
 
     def _fc_message(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
-        """A message from the flight controller (or any other sender)."""
-        if name == "TIMESYNC":
-            sent = self._pending_timesync.pop(int(msg.ts1), None)
-            if msg.tc1 != 0 and sent is not None:
-                self.clock.add_timesync(sent, arrival_s - sent, msg.tc1 * 1e-9)
-            return []
-        if name in IMU_PRIORITY:
-            return self._imu(arrival_s, msg, name)
-        if name == "SCALED_PRESSURE":
-            return self._baro(arrival_s, msg)
-        if name == "ATTITUDE":
-            t = self._fc_time(arrival_s, msg, name)
-            ev = mavlink.attitude_to_event(msg, t) if t is not None else None
-            return [ev] if isinstance(ev, AttitudeEvent) else []
-        if name == "SYSTEM_TIME":
-            self._fc_time(arrival_s, msg, name)
+        """A message from the flight controller (or any other sender): by type through ``_fc_handlers``."""
+        handler = self._fc_handlers.get(name)
+        return [] if handler is None else handler(arrival_s, msg, name)
+
+    def _timesync(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
+        """The FC's TIMESYNC answer to one of our requests: a round trip for the clock."""
+        sent = self._pending_timesync.pop(int(msg.ts1), None)
+        if msg.tc1 != 0 and sent is not None:
+            self.clock.add_timesync(sent, arrival_s - sent, msg.tc1 * 1e-9)
+        return []
+
+    def _attitude(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
+        t = self._fc_time(arrival_s, msg, name)
+        ev = mavlink.attitude_to_event(msg, t) if t is not None else None
+        return [ev] if isinstance(ev, AttitudeEvent) else []
+
+    def _system_time(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
+        self._fc_time(arrival_s, msg, name)
         return []
 
     def _fc_time(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> float | None:
@@ -207,8 +250,8 @@ class RecordingDecoder:
                 self.counters.events[Source.MAG] += 1
         return out
 
-    def _baro(self, arrival_s: float, msg: mavlink.MavMessage) -> list[SensorEvent]:
-        t = self._fc_time(arrival_s, msg, "SCALED_PRESSURE")
+    def _baro(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
+        t = self._fc_time(arrival_s, msg, name)
         if t is not None and msg.press_abs == self._last_press_abs:
             # The last event's reading again (so valid, same pressure): a duplicate, known before converting it.
             self.counters.duplicates[Source.BARO] += 1
@@ -243,23 +286,35 @@ class RecordingDecoder:
             return []
         kind, data = tunnel
         if kind == PAYLOAD_MARVELMIND:
-            t = arrival_s - self.settings.marvelmind_latency_s
-            events = self.marvelmind.feed_events(data, t)
-            self.counters.events[Source.MARVELMIND] += len(events)
-            if not self.settings.hedge_positions and not self.marvelmind.skip_events \
-                    and any(isinstance(e, BeaconPositionsEvent) for e in events):
-                self.marvelmind.skip_events = POSITION_CODES
-            return events
+            return self._marvelmind_bytes(arrival_s, data)
         if kind == PAYLOAD_SFM3000:
-            try:
-                flow = self.sfm3000.feed(data, arrival_s)
-            except DecodeError:
-                return []
-            if flow is None:
-                return []
-            self.counters.events[Source.FLOW] += 1
-            return [flow]
+            return self._sfm3000_read(arrival_s, data)
         return []
+
+    def _marvelmind_bytes(self, arrival_s: float, data: bytes) -> list[SensorEvent]:
+        """Bytes of one Marvelmind serial read, through the frame decoder (events at arrival - latency)."""
+        marvelmind = self.marvelmind
+        events = marvelmind.feed_events(data, arrival_s - self.settings.marvelmind_latency_s)
+        counted = self.counters.events
+        if events:
+            counted[_MARVELMIND] += len(events)
+            if not self.settings.hedge_positions and not marvelmind.skip_events \
+                    and any(isinstance(e, BeaconPositionsEvent) for e in events):
+                marvelmind.skip_events = POSITION_CODES
+        elif _MARVELMIND not in counted:
+            counted[_MARVELMIND] = 0  # counted from the first read on, as a source that is there
+        return events
+
+    def _sfm3000_read(self, arrival_s: float, data: bytes) -> list[SensorEvent]:
+        """One SFM3000 read through its decoder."""
+        try:
+            flow = self.sfm3000.feed(data, arrival_s)
+        except DecodeError:
+            return []
+        if flow is None:
+            return []
+        self.counters.events[Source.FLOW] += 1
+        return [flow]
 
     def decode_errors(self) -> dict[str, int]:
         """Undecodable inputs by source (interfaces.md section 4 ``decode_errors``)."""

@@ -80,6 +80,8 @@ _BEACON_MM = struct.Struct("<Biiix")
 _DIST_SLOTS = struct.Struct("<B" + "BIx" * 4)
 _DIST_TAIL = struct.Struct("<IHx")
 _DIST_TAIL_NT = struct.Struct("<qHx")
+_DIST = struct.Struct(_DIST_SLOTS.format + _DIST_TAIL.format[1:])
+_DIST_NT = struct.Struct(_DIST_SLOTS.format + _DIST_TAIL_NT.format[1:])
 _IMU_RAW = struct.Struct("<9h6xI4x")
 _IMU_RAW_NT = struct.Struct("<9h6xq4x")
 _FUSION = struct.Struct("<iii4h3h3h2xI4x")
@@ -418,22 +420,25 @@ def _position_event(code: int, payload: bytes, timestamp_ms: bool, t: float) -> 
 
 
 def _ranges_event(code: int, payload: bytes, timestamp_ms: bool, t: float) -> SensorEvent | None:
-    h, a0, d0, a1, d1, a2, d2, a3, d3 = _DIST_SLOTS.unpack_from(payload)
-    ts, _ = (_DIST_TAIL_NT if _is_nt(code) else _DIST_TAIL).unpack_from(payload, _DIST_SLOTS.size)
+    if code == CODE_RAW_DISTANCES:
+        h, a0, d0, a1, d1, a2, d2, a3, d3, ts, _ = _DIST.unpack_from(payload)
+        t_source = ts / 1000.0 if timestamp_ms else ts * _TICK_S
+    else:
+        h, a0, d0, a1, d1, a2, d2, a3, d3, ts, _ = _DIST_NT.unpack_from(payload)
+        t_source = ts / 1000.0
+    if a0 and a1 and a2 and a3:  # all four slots used: _ranges_m written out
+        return RangesEvent(t, h, ((a0, d0 / 1000.0), (a1, d1 / 1000.0), (a2, d2 / 1000.0), (a3, d3 / 1000.0)),
+                           t_source)
     ranges = _ranges_m(((a0, d0), (a1, d1), (a2, d2), (a3, d3)))
     if not ranges:
         return None
-    return RangesEvent(t=t, hedge_address=h, ranges=ranges, t_source=_source_time_s(code, ts, timestamp_ms))
+    return RangesEvent(t, h, ranges, t_source)
 
 
 def _beacons_event(code: int, payload: bytes, timestamp_ms: bool, t: float) -> SensorEvent | None:
     frame = _parse_beacons(code, payload, timestamp_ms)
     assert isinstance(frame, BeaconPositions)
     return BeaconPositionsEvent(t=t, beacons=frame.positions_m)
-
-
-def _no_event(code: int, payload: bytes, timestamp_ms: bool, t: float) -> SensorEvent | None:
-    return None
 
 
 _EventParser = Callable[[int, bytes, bool, float], SensorEvent | None]
@@ -446,8 +451,8 @@ class _Spec:
     size: int
     fixed: bool
     parse: _Parser
-    event: _EventParser = _no_event
-    """The frame's core event straight from the payload (what frame_to_event gives), or None."""
+    event: _EventParser | None = None
+    """The frame's core event straight from the payload (what frame_to_event gives, or None); None: never one."""
     record: int = 0
 
     def length_ok(self, n: int) -> bool:
@@ -462,8 +467,8 @@ _SPECS: dict[int, _Spec] = {
     CODE_NT_POSITION_MM: _Spec(_POS_NT.size, False, _parse_position, _position_event),
     CODE_BEACONS_CM: _Spec(1, False, _parse_beacons, _beacons_event, _BEACON_CM.size),
     CODE_BEACONS_MM: _Spec(1, False, _parse_beacons, _beacons_event, _BEACON_MM.size),
-    CODE_RAW_DISTANCES: _Spec(_DIST_SLOTS.size + _DIST_TAIL.size, True, _parse_distances, _ranges_event),
-    CODE_NT_RAW_DISTANCES: _Spec(_DIST_SLOTS.size + _DIST_TAIL_NT.size, False, _parse_distances, _ranges_event),
+    CODE_RAW_DISTANCES: _Spec(_DIST.size, True, _parse_distances, _ranges_event),
+    CODE_NT_RAW_DISTANCES: _Spec(_DIST_NT.size, False, _parse_distances, _ranges_event),
     CODE_IMU_RAW: _Spec(_IMU_RAW.size, True, _parse_imu_raw),
     CODE_NT_IMU_RAW: _Spec(_IMU_RAW_NT.size, False, _parse_imu_raw),
     CODE_IMU_FUSION: _Spec(_FUSION.size, True, _parse_fusion),
@@ -484,7 +489,17 @@ _POSITION_FLAGS_AT = {
     CODE_POSITION_MM: struct.calcsize("<Iiii"),
     CODE_NT_POSITION_MM: struct.calcsize("<qiii"),
 }
-"""Offset of the flags byte in the payload of each position code."""
+"""Offset of the flags byte in the payload of each position code (never 0)."""
+
+_ScanEntry = tuple[bytes, _Parser, _EventParser | None, int, bool]
+_SCAN: dict[int, _ScanEntry] = {
+    code: (bytes(spec.length_ok(n) for n in range(256)), spec.parse, spec.event, _POSITION_FLAGS_AT.get(code, 0),
+           code in _POSITION_FLAGS_AT and not _is_nt(code))
+    for code, spec in _SPECS.items()
+}
+"""What the decoder's scan needs of each known code: which payload lengths N are allowed (indexed by N), the
+frame and event parsers, the offset of the position flags byte (0: none), whether the frame sets the format
+of later regular timestamps (a regular position frame)."""
 
 
 # --- decoder --------------------------------------------------------------------------------
@@ -523,13 +538,15 @@ class MarvelmindDecoder:
     type is not cross-checked against the code, as in MM-C and ArduPilot). A candidate is
     rejected as soon as one of its bytes breaks a rule, and the search restarts at the byte after
     its ``0xFF``, so a frame that begins inside a rejected one is still found. An incomplete
-    candidate whose bytes so far are valid is held until more data comes. Position frames with
-    flag bit 0 set are returned (``valid`` False) and counted in ``stats.invalid_fixes``.
+    candidate whose bytes so far are valid is held until more data comes (once its header is
+    whole, until it can be complete). Position frames with flag bit 0 set are returned
+    (``valid`` False) and counted in ``stats.invalid_fixes``.
     """
 
     def __init__(self) -> None:
         self.stats = DecoderStats()
         self._buf = b""  # an incomplete candidate frame, starting with 0xFF
+        self._need = 0  # its length when its header is whole (it cannot be complete before), else 0
         self._timestamp_ms = True  # latest regular position frame's flag bit 1
         self._in_frame_run = True  # no byte skipped since the last frame (or the start)
         self.skip_events: frozenset[int] = frozenset()
@@ -559,21 +576,38 @@ class MarvelmindDecoder:
         """The scan of :meth:`feed` (``t`` None: frames) and :meth:`feed_events` (events at ``t``)."""
         frames: list[Frame] = []
         out: list[SensorEvent] = []
-        work = self._buf + data if self._buf else bytes(data)
+        buf = self._buf
+        if buf:
+            if len(buf) + len(data) < self._need:  # the held candidate is still incomplete: nothing else to do
+                self._buf = buf + data
+                return frames if t is None else out
+            work = buf + data
+        else:
+            work = bytes(data)
         stats = self.stats
+        skip = self.skip_events
         n = len(work)
         pos = 0
+        need = 0
         while True:
-            i = work.find(DEST_BROADCAST, pos)
-            stray = (n if i < 0 else i) - pos
-            if stray:
-                stats.skipped_bytes += stray
-                if self._in_frame_run:
-                    stats.stray_runs += 1
-                    self._in_frame_run = False
-            if i < 0:
-                self._buf = b""
-                return frames if t is None else out
+            # The next frame usually starts right where the last one ended: test that byte before calling find.
+            if pos >= n:
+                i = -1
+            elif work[pos] == DEST_BROADCAST:
+                i = pos
+            else:
+                i = work.find(DEST_BROADCAST, pos)
+            if i != pos:
+                stray = (n if i < 0 else i) - pos
+                if stray:
+                    stats.skipped_bytes += stray
+                    if self._in_frame_run:
+                        stats.stray_runs += 1
+                        self._in_frame_run = False
+                if i < 0:
+                    self._buf = b""
+                    self._need = 0
+                    return frames if t is None else out
             pos = i + 1  # where the search goes on if this candidate is rejected
             avail = n - i
             if avail < 2:
@@ -587,34 +621,35 @@ class MarvelmindDecoder:
             if avail < 4:
                 break
             code = work[i + 2] | work[i + 3] << 8
-            spec = _SPECS.get(code)
-            if spec is None:
+            entry = _SCAN.get(code)
+            if entry is None:
                 stats.unknown_codes += 1
                 stats.skipped_bytes += 1
                 self._in_frame_run = False
                 continue
             if avail < HEADER_LEN:
                 break
+            lengths, parse, event, flags_at, sets_format = entry
             length = work[i + 4]
-            if not spec.length_ok(length):
+            if not lengths[length]:
                 stats.length_errors += 1
                 stats.skipped_bytes += 1
                 self._in_frame_run = False
                 continue
             end = i + HEADER_LEN + length + CRC_LEN
             if end > n:
+                need = end - i
                 break
             if _modbus(work[i:end]) != 0:
                 stats.crc_errors += 1
                 stats.skipped_bytes += 1
                 self._in_frame_run = False
                 continue
-            payload = work[i + HEADER_LEN : end - CRC_LEN]
             try:
                 if t is None:
-                    frames.append(spec.parse(code, payload, self._timestamp_ms))
-                elif code not in self.skip_events:
-                    ev = spec.event(code, payload, self._timestamp_ms, t)
+                    frames.append(parse(code, work[i + HEADER_LEN : end - CRC_LEN], self._timestamp_ms))
+                elif event is not None and code not in skip:
+                    ev = event(code, work[i + HEADER_LEN : end - CRC_LEN], self._timestamp_ms, t)
                     if ev is not None:
                         out.append(ev)
             except DecodeError:
@@ -625,15 +660,15 @@ class MarvelmindDecoder:
             stats.frames += 1
             stats.frame_bytes += end - i
             self._in_frame_run = True
-            flags_at = _POSITION_FLAGS_AT.get(code)
-            if flags_at is not None:
-                flags = payload[flags_at]
+            if flags_at:
+                flags = work[i + HEADER_LEN + flags_at]
                 if flags & FLAG_NOT_AVAILABLE:
                     stats.invalid_fixes += 1
-                if not _is_nt(code):
+                if sets_format:
                     self._timestamp_ms = bool(flags & FLAG_TIMESTAMP_MS)
             pos = end
         self._buf = work[i:]
+        self._need = need
         return frames if t is None else out
 
 

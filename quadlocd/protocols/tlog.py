@@ -63,6 +63,9 @@ _WINDOW_USEC = 3 * 24 * 3600 * 1_000_000  # pymavlink's scan_timestamp window: 3
 _MARKERS = re.compile(b"[\xfd\xfe]")
 _CHUNK = 1 << 16
 _TIME = struct.Struct(">Q")
+_FAST_HEADER = struct.Struct(">QBBB4x3s")
+"""What the reader's fast path needs of a record: time, then the MAVLink 2 magic, length, incompat flags and the
+message id's 3 bytes (little-endian; compat flags, sequence and sender ids skipped)."""
 _MAVLINK_MAP = mavlink2.mavlink_map
 _CRC_EXTRA = [bytes((k,)) for k in range(256)]
 _UNSEEN: Final[Any] = object()
@@ -415,26 +418,26 @@ class TlogReader:
         if decode:
             msg_id = packet_header(packet)[0]
             if msg_id not in self._raw_ids:
-                plain = _plain_type(msg_id)
+                plain = plain_type(msg_id)
                 if plain is not None and (packet[0] == MAGIC_V1 or packet[2] == 0):
-                    return TlogRecord(t_usec, _decode_plain(packet, msg_id, plain), packet)
+                    return TlogRecord(t_usec, decode_plain(packet, msg_id, plain), packet)
                 return TlogRecord(t_usec, self._mav.decode(bytearray(packet)), packet)
         return TlogRecord(t_usec, None, packet)
 
-    def _fast_entry(self, msg_id: int) -> tuple[bytes, _PlainType | None] | None:
-        """(CRC extra byte, plain type; None for an id left raw) of an id the fast path reads, else None."""
+    def _fast_entry(self, msg_id: int) -> tuple[bytes, PlainType | None, int] | None:
+        """(CRC extra byte, plain type (None for an id left raw), the id) of an id the fast path reads, else None."""
         msg_type = _MAVLINK_MAP.get(msg_id)
         if msg_type is None:
             return None
         if msg_id in self._raw_ids:
-            return _CRC_EXTRA[msg_type.crc_extra], None
-        plain = _plain_type(msg_id)
-        return None if plain is None else (_CRC_EXTRA[msg_type.crc_extra], plain)
+            return _CRC_EXTRA[msg_type.crc_extra], None, msg_id
+        plain = plain_type(msg_id)
+        return None if plain is None else (_CRC_EXTRA[msg_type.crc_extra], plain, msg_id)
 
     def _records(self) -> Iterator[TlogRecord]:
         stats = self.stats
         pos = 0
-        fast: dict[int, tuple[bytes, _PlainType | None] | None] = {}
+        fast: dict[bytes, tuple[bytes, PlainType | None, int] | None] = {}  # by the message id's 3 bytes
         make = tuple.__new__
         while True:
             # Fast path, the common case: right after an accepted record, a whole record is buffered and it
@@ -448,17 +451,16 @@ class TlogReader:
                 i = pos - base
                 last = len(buf) - _LOOKAHEAD
                 while i <= last:
-                    p = i + _TIME_LEN
-                    (t_usec,) = _TIME.unpack_from(buf, i)
-                    if buf[p] != MAGIC_V2 or buf[p + 2] or not ref - _WINDOW_USEC <= t_usec <= ref + _WINDOW_USEC:
+                    t_usec, magic, length, incompat, key = _FAST_HEADER.unpack_from(buf, i)
+                    if magic != MAGIC_V2 or incompat or not ref - _WINDOW_USEC <= t_usec <= ref + _WINDOW_USEC:
                         break
-                    msg_id = buf[p + 7] | buf[p + 8] << 8 | buf[p + 9] << 16
-                    entry = fast.get(msg_id, _UNSEEN)
+                    entry = fast.get(key, _UNSEEN)
                     if entry is _UNSEEN:
-                        entry = fast[msg_id] = self._fast_entry(msg_id)
+                        entry = fast[key] = self._fast_entry(int.from_bytes(key, "little"))
                     if entry is None:
                         break
-                    body_end = p + _HEADER_V2 + buf[p + 1]
+                    p = i + _TIME_LEN
+                    body_end = p + _HEADER_V2 + length
                     if crc16_mcrf4xx(entry[0], crc16_mcrf4xx(buf[p + 1 : body_end])) \
                             != buf[body_end] | buf[body_end + 1] << 8:
                         break
@@ -466,10 +468,11 @@ class TlogReader:
                     packet = buf[p:i]
                     plain = entry[1]
                     stats.records += 1
-                    self._last_t = ref = t_usec
+                    ref = t_usec
                     pos = base + i
-                    yield make(TlogRecord, (t_usec, None if plain is None else _decode_plain(packet, msg_id, plain),
+                    yield make(TlogRecord, (t_usec, None if plain is None else decode_plain(packet, entry[2], plain),
                                             packet))
+                self._last_t = ref
             if self._ensure(pos, 1) <= 0:
                 return
             kind, total, t_usec = self._classify(pos)
@@ -522,8 +525,8 @@ class TlogReader:
 
 
 @dataclass(slots=True)
-class _PlainType:
-    """A message type without array or string fields: decoded by :func:`_decode_plain`."""
+class PlainType:
+    """A message type without array or string fields: decoded by :func:`decode_plain`."""
 
     cls: type[MavMessage]
     unpacker: struct.Struct
@@ -534,11 +537,11 @@ class _PlainType:
     type are built from it and their fields without running the constructor."""
 
 
-_PLAIN_TYPES: dict[int, _PlainType | None] = {}
+_PLAIN_TYPES: dict[int, PlainType | None] = {}
 
 
-def _plain_type(msg_id: int) -> _PlainType | None:
-    """The :class:`_PlainType` of a known message id, or None if the type has arrays or strings."""
+def plain_type(msg_id: int) -> PlainType | None:
+    """The :class:`PlainType` of a known message id, or None if the type has arrays or strings."""
     try:
         return _PLAIN_TYPES[msg_id]
     except KeyError:
@@ -547,12 +550,12 @@ def _plain_type(msg_id: int) -> _PlainType | None:
     plain = None
     if sum(cls.lengths) == len(cls.lengths) and not any(c in cls.unpacker.format for c in "sc"):
         order = tuple(cls.orders)
-        plain = _PlainType(cls, cls.unpacker, None if order == tuple(range(len(order))) else order)
+        plain = PlainType(cls, cls.unpacker, None if order == tuple(range(len(order))) else order)
     _PLAIN_TYPES[msg_id] = plain
     return plain
 
 
-def _decode_plain(packet: bytes, msg_id: int, plain: _PlainType) -> MavMessage:
+def decode_plain(packet: bytes, msg_id: int, plain: PlainType) -> MavMessage:
     """What ``MAVLink.decode`` returns for a CRC-checked, unsigned packet of a plain type (same attributes)."""
     v2 = packet[0] == MAGIC_V2
     start = _HEADER_V2 if v2 else _HEADER_V1
@@ -613,17 +616,18 @@ def packet_fields(packet: bytes) -> MavMessage | None:
     with ``get_type()`` and ``get_fieldnames()`` as pymavlink's; None for other types and unknown ids.
     The sender's ids are in the header (:func:`packet_header`).
     """
-    msg_id = packet_header(packet)[0]
+    v2 = packet[0] == MAGIC_V2
+    msg_id = packet[7] | packet[8] << 8 | packet[9] << 16 if v2 else packet[5]
     try:
         view = _FIELDS_TYPES[msg_id]
     except KeyError:
-        plain = _plain_type(msg_id) if msg_id in _MAVLINK_MAP else None
+        plain = plain_type(msg_id) if msg_id in _MAVLINK_MAP else None
         view = _FIELDS_TYPES[msg_id] = None if plain is None else _fields_type(plain.cls)
     if view is None:
         return None
     plain = _PLAIN_TYPES[msg_id]
     assert plain is not None
-    start = _HEADER_V2 if packet[0] == MAGIC_V2 else _HEADER_V1
+    start = _HEADER_V2 if v2 else _HEADER_V1
     length = packet[1]
     unpacker = plain.unpacker
     if length >= unpacker.size:

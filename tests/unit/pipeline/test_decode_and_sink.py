@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import itertools
 import math
 from pathlib import Path
 from typing import Any
@@ -77,9 +78,15 @@ def test_csv_row_values_and_nan_for_a_negative_variance() -> None:
     assert writer.rows == 2
 
 
+def _plain(v: object) -> object:
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    return {k: _plain(x) for k, x in v.items()} if isinstance(v, dict) else v
+
+
 def _fields(ev: object) -> tuple[str, list[object]]:
     values = [getattr(ev, f.name) for f in dataclasses.fields(ev)]  # type: ignore[arg-type]
-    return type(ev).__name__, [v.tolist() if isinstance(v, np.ndarray) else v for v in values]
+    return type(ev).__name__, [_plain(v) for v in values]
 
 
 def _both_ways(records: list[tuple[float, bytes]]) -> tuple[RecordingDecoder, RecordingDecoder]:
@@ -149,3 +156,59 @@ def test_hedge_fixes_are_counted_but_not_decoded_once_the_beacons_are_known_unle
     # Not used: the fix before the beacon map still goes to the estimator (it aligns on it); from the
     # read after the map on, fixes are not decoded into events.
     assert kinds[False] == [HedgePositionEvent, RangesEvent, BeaconPositionsEvent, RangesEvent]
+
+
+def test_device_reads_from_packets_decode_as_their_pymavlink_messages() -> None:
+    """Marvelmind and SFM3000 TUNNEL packets: reads that end in zero bytes (which MAVLink 2 drops from the
+    packet), an empty one, one of 128 bytes, payload_length beyond 128, another sender, an unknown payload
+    type; the packet path must give the events and counters pymavlink's messages give."""
+    from quadlocd.protocols import marvelmind as mm
+    from quadlocd.protocols.tlog import PAYLOAD_MARVELMIND, PAYLOAD_SFM3000
+
+    own = mavlink2.MAVLink(None, srcSystem=1, srcComponent=197)
+    other = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    def tunnel(mav: Any, kind: int, data: bytes, length: int | None = None) -> bytes:
+        msg = mavlink2.MAVLink_tunnel_message(0, 0, kind, len(data) if length is None else length,
+                                              list(data) + [0] * (128 - len(data)))
+        return bytes(msg.pack(mav))
+
+    frames = [mm.encode_beacon_positions_mm([(1, 0, 0, 0), (2, 20000, 0, 4000), (3, 0, 20000, 0)])]
+    for k in range(20):  # zero coordinates and slots: many frames and cuts end in zero bytes
+        frames += [mm.encode_raw_distances(9, [(1, 5000 + k), (2, 0), (3, 7000)][: 1 + k % 3], 256 * k),
+                   mm.encode_hedge_position_mm(256 * k, 0, 0, 1000 * (k % 2), 0x02, 9)]
+    stream = b"".join(frames)
+    cuts = [0]
+    while cuts[-1] < len(stream):
+        # Cut after a zero byte where there is one within a few bytes, else after 1..37 bytes.
+        nxt = cuts[-1] + 1 + (7 * len(cuts)) % 37
+        zero = stream.find(b"\0", cuts[-1], nxt)
+        cuts.append(min(len(stream), zero + 1 if zero >= 0 else nxt))
+    reads = [stream[a:b] for a, b in itertools.pairwise(cuts)]
+    assert sum(r.endswith(b"\0") for r in reads) > 20
+    packets = [tunnel(own, PAYLOAD_MARVELMIND, r) for r in reads]
+    assert any(len(p) < 12 + 5 + len(r) for p, r in zip(packets, reads, strict=True))  # trailing zeros dropped
+    packets[1:1] = [tunnel(own, PAYLOAD_MARVELMIND, b""), tunnel(own, PAYLOAD_MARVELMIND, stream[:128]),
+                    tunnel(own, PAYLOAD_MARVELMIND, stream[:20], length=200),
+                    tunnel(other, PAYLOAD_MARVELMIND, reads[0]),
+                    tunnel(own, 0xA003, reads[0]), tunnel(own, PAYLOAD_SFM3000, bytes([0x7D, 0x00, 0x7B])),
+                    tunnel(own, PAYLOAD_SFM3000, bytes([0x80, 0x00, 0x00])), tunnel(own, PAYLOAD_SFM3000, b"\x80"),
+                    tunnel(own, PAYLOAD_SFM3000, b"", length=129)]
+    by_msg, by_packet = _both_ways([(100.0 + 0.001 * k, p) for k, p in enumerate(packets)])
+    assert list(by_packet.counters.events.items()) == list(by_msg.counters.events.items())  # keys, order, counts
+    assert by_packet.decode_errors() == by_msg.decode_errors()
+    assert by_packet.counters.decode_errors["tunnel"] == 2
+    assert by_packet.marvelmind.stats == by_msg.marvelmind.stats and by_packet.sfm3000.stats == by_msg.sfm3000.stats
+    assert by_msg.marvelmind.stats.frames == len(frames) + 2  # the stream, and the beacon frame in the 128 bytes twice
+
+
+def test_a_device_is_counted_from_its_first_read_even_without_events() -> None:
+    """The summary lists a source from its first read on, in the order the sources were first read."""
+    from quadlocd.protocols.tlog import PAYLOAD_MARVELMIND, PAYLOAD_SFM3000, tunnel_packets
+
+    dec = RecordingDecoder(DecoderSettings())
+    (half_frame,) = tunnel_packets(0, 1, 197, PAYLOAD_MARVELMIND, b"\xff\x47\x11\x00\x16\x01\x02")
+    flow = bytes([0x7D, 0x00, 0x7B])  # 7B: the CRC-8 of 7D 00 (protocols.md section 7: init 0, polynomial 0x31)
+    (flow_read,) = tunnel_packets(1, 1, 197, PAYLOAD_SFM3000, flow)
+    assert dec.feed_packet(1.0, half_frame) == [] and dec.feed_packet(1.1, flow_read) != []
+    assert list(dec.counters.events.items()) == [("marvelmind", 0), ("flow", 1)]
