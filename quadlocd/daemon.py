@@ -59,7 +59,6 @@ from quadlocd.protocols import mavlink
 from quadlocd.protocols.tlog import (
     PAYLOAD_MARVELMIND,
     PAYLOAD_SFM3000,
-    packet_header,
     tunnel_packets,
 )
 
@@ -149,7 +148,6 @@ class Daemon:
                                  flush_interval_s=rec.flush_interval_s, max_file_s=rec.max_file_s) \
             if rec.enabled else None
         self._tunnel_seq = 0
-        self._parser = mavlink.new_mav(0, 0)
         self.pipeline = app.pipeline(cfg, on_solution=self._on_solution, on_status=self._on_status,
                                      on_event=self._on_event)
         self.predictor = OutputPredictor(self.pipeline.estimator.p.ins)
@@ -168,7 +166,8 @@ class Daemon:
             on_fc_reboot=self._on_fc_reboot,
         )
         self.marvelmind = MarvelmindSession(cfg.marvelmind.port, cfg.marvelmind.baud, self._on_marvelmind_bytes,
-                                            _ignore, cfg.marvelmind.latency_ms * 1e-3, decode=False) \
+                                            _ignore, cfg.marvelmind.latency_ms * 1e-3, decode=False,
+                                            decoder=self.pipeline.decoder.marvelmind) \
             if cfg.marvelmind.enabled else None
         fl = cfg.flow
         self.flow = Sfm3000Session(bus_factory or functools.partial(open_bus, fl.bus), fl.address, fl.rate_hz, 1,
@@ -209,14 +208,12 @@ class Daemon:
             self.stats.origin_confirmed += 1
             _log.info("flight controller origin set", lat=msg.latitude * 1e-7, lon=msg.longitude * 1e-7,
                       alt_m=msg.altitude * 1e-3)
-        self.pipeline.feed(t, msg)
+        self.pipeline.feed_packet(t, raw)  # as replay feeds the recorded packet (False: a type it does not read)
 
     def _on_sent(self, t: float, packet: bytes) -> None:
         t = self._stamp(t)
         self._record(t, packet)
-        if packet_header(packet)[0] == mavlink2.MAVLINK_MSG_ID_TIMESYNC:  # our requests time the FC clock
-            msg = self._parser.decode(bytearray(packet))
-            self.pipeline.feed(t, msg)
+        self.pipeline.feed_packet(t, packet)  # our TIMESYNC requests time the FC clock
 
     def _record_tunnel(self, t: float, kind: int, data: bytes) -> None:
         """Record device bytes as TUNNEL packets of our own ids (their own sequence numbers)."""

@@ -2,10 +2,18 @@
 
 One ``mavutil.mavlink_connection`` per link (protocols.md section 6.2: never two objects on one
 endpoint), read without blocking the event loop: ``loop.add_reader`` on ``conn.fd`` (pymavlink
-reads are non-blocking), or a reader thread where there is no fd; never
-``recv_match(blocking=True)``. Every received message goes to ``on_message(arrival_time, msg,
-raw_bytes)``, ``arrival_time`` being :func:`quadlocd.io.clock.now` (s) when it was read and ``raw_bytes`` the
-packet as received (for the recorder). Every packet sent goes to ``on_sent(time, raw_bytes)``.
+reads are non-blocking; one read, a whole UDP datagram, per readiness), or a reader thread where
+there is no fd; never ``recv_match(blocking=True)``. Every received message goes to
+``on_message(arrival_time, msg, raw_bytes)``, ``arrival_time`` being :func:`quadlocd.io.clock.now` (s) when it
+was read and ``raw_bytes`` the packet as received (for the recorder). Every packet sent goes to
+``on_sent(time, raw_bytes)``.
+
+Decoding: on a link without signing, the unsigned MAVLink 2 packets of plain types (no array or
+string field: the IMU, barometer, attitude, clock and heartbeat messages) are CRC-checked here
+and decoded by the tlog reader's per-type templates into the objects pymavlink's decoder gives
+(the same attributes), at a third of its cost; everything else (MAVLink 1, other types, damage,
+and every packet of a signed link, whose signatures pymavlink checks) goes to the codec's
+``parse_buffer``.
 
 The connection always speaks MAVLink 2 with the ardupilotmega dialect: pymavlink would
 otherwise start in MAVLink 1 and, on the first MAVLink 2 packet, replace its codec object,
@@ -44,6 +52,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Final
 
 import structlog
+from fastcrc.crc16 import mcrf4xx as crc16_mcrf4xx  # MAVLink's X.25 CRC, compiled (a pymavlink dependency)
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -60,6 +69,7 @@ from quadlocd.protocols.mavlink import (
     new_mav,
     source_time_s,
 )
+from quadlocd.protocols.tlog import MAGIC_V2, PlainType, decode_plain, plain_type  # the tlog reader's templates
 
 DEFAULT_RATES_HZ: Final[Mapping[int, float]] = {
     mavlink2.MAVLINK_MSG_ID_RAW_IMU: 100.0,
@@ -84,7 +94,6 @@ TIMESYNC_PENDING_S: Final = 5.0
 SIGNING_KEY_LEN: Final = 32
 """MAVLink 2 signing key length, bytes."""
 
-_MAX_MESSAGES_PER_WAKEUP = 1000
 _READ_SIZE = 65535  # bytes per read: any UDP datagram, or all a serial port holds
 _READER_POLL_S = 0.002
 _WATCHDOG_S = 0.5
@@ -103,7 +112,49 @@ _FC_CLOCK_MESSAGES: Final = frozenset({
 })
 """Messages whose ``time_usec`` / ``time_boot_ms`` is the FC boot clock (not e.g. GPS UNIX time)."""
 
+_V2_OVERHEAD = 12  # MAVLink 2 header (10) and CRC (2), bytes
+_TEMPLATES: dict[int, tuple[bytes, PlainType] | None] = {}
+"""Message id -> (CRC extra byte, plain type) of the ids decoded by template; None: by pymavlink."""
+
 _log = structlog.get_logger(__name__)
+
+
+def _template(msg_id: int) -> tuple[bytes, PlainType] | None:
+    """The CRC extra byte and plain type of ``msg_id`` (cached), or None for an unknown id or a type with arrays."""
+    try:
+        return _TEMPLATES[msg_id]
+    except KeyError:
+        pass
+    cls = mavlink2.mavlink_map.get(msg_id)
+    plain = None if cls is None else plain_type(msg_id)
+    entry = _TEMPLATES[msg_id] = None if cls is None or plain is None else (bytes((cls.crc_extra,)), plain)
+    return entry
+
+
+def parse_unsigned(mav: MAVLink, data: bytes) -> list[tuple[MavMessage, bytes | None]]:
+    """The messages in ``data`` (one read of a link without signing), each with its packet (None: use its msgbuf).
+
+    Whole unsigned MAVLink 2 packets of plain types at the start, with a good CRC, are decoded by template
+    (module docstring) unless ``mav`` holds the start of a packet from an earlier read; from the first
+    other byte on, ``data`` goes to ``mav.parse_buffer`` (which then keeps what a serial read cut short).
+    """
+    out: list[tuple[MavMessage, bytes | None]] = []
+    pos = 0
+    n = len(data)
+    if not mav.buf_len():
+        while pos + _V2_OVERHEAD <= n and data[pos] == MAGIC_V2 and not data[pos + 2]:
+            end = pos + _V2_OVERHEAD + data[pos + 1]
+            msg_id = data[pos + 7] | data[pos + 8] << 8 | data[pos + 9] << 16
+            entry = _template(msg_id) if end <= n else None
+            if entry is None or crc16_mcrf4xx(entry[0], crc16_mcrf4xx(data[pos + 1 : end - 2])) \
+                    != data[end - 2] | data[end - 1] << 8:
+                break
+            packet = data[pos:end]
+            out.append((decode_plain(packet, msg_id, entry[1]), packet))
+            pos = end
+    if pos < n:
+        out.extend((msg, None) for msg in mav.parse_buffer(data[pos:] if pos else data) or ())
+    return out
 
 
 # -- the link ----------------------------------------------------------------------------------
@@ -111,7 +162,7 @@ _log = structlog.get_logger(__name__)
 
 def _allow_unsigned(mav: MAVLink, msg_id: int) -> bool:
     """pymavlink's ``allow_unsigned_callback``: only RADIO_STATUS may come unsigned."""
-    return msg_id == mavlink2.MAVLINK_MSG_ID_RADIO_STATUS
+    return bool(msg_id == mavlink2.MAVLINK_MSG_ID_RADIO_STATUS)
 
 
 class AutopilotLink:
@@ -326,27 +377,26 @@ class AutopilotLink:
     # -- receiving ------------------------------------------------------------------------------
 
     def _on_readable(self) -> None:
-        """add_reader callback: read and parse everything available, stamped with the wake-up time.
-
-        Whole reads (a UDP datagram, what a serial port holds) go to the codec's ``parse_buffer``
-        (pymavlink's ``recv_msg`` would read and parse once per message, and do bookkeeping we
-        do not use).
-        """
+        """add_reader callback: read once (a UDP datagram, what a serial port holds) and parse it, stamped with
+        the wake-up time (module docstring: decoding). pymavlink's ``recv_msg`` would read and parse once per
+        message, and do bookkeeping we do not use."""
         conn = self._conn
         if conn is None:
             return
         t, t_monotonic = clock.now(), time.monotonic()
         try:
+            # One read per readiness (the fd is watched level-triggered: what is left wakes the loop again, after
+            # the others had their turn), so no read is spent finding the socket empty.
+            data = conn.recv(_READ_SIZE)
+            if not data:
+                return
             mav = conn.mav
-            n = 0
-            while n < _MAX_MESSAGES_PER_WAKEUP:
-                data = conn.recv(_READ_SIZE)
-                if not data:
-                    return
+            if self.signing_key is None:
+                for msg, packet in parse_unsigned(mav, data):
+                    self._dispatch(msg, t, t_monotonic, packet)
+            else:
                 for msg in mav.parse_buffer(data) or ():
-                    n += 1
                     self._dispatch(msg, t, t_monotonic)
-            asyncio.get_running_loop().call_soon(self._on_readable)  # a flood: let others run first
         except OSError as e:  # serial.SerialException included
             self._lose(DeviceGoneError(f"{self.url}: read failed: {e}"))
         except Exception as e:  # DeviceGoneError from a reply we sent, or a bug in a callback
@@ -379,8 +429,9 @@ class AutopilotLink:
             except Exception as e:
                 self._lose(e)
 
-    def _dispatch(self, msg: MavMessage, t: float, t_monotonic: float) -> None:
-        """One parsed message: count it, update the link state, pass it on."""
+    def _dispatch(self, msg: MavMessage, t: float, t_monotonic: float, packet: bytes | None = None) -> None:
+        """One parsed message (``packet``: its bytes, None to take them from ``msg``): count it, update the link
+        state, pass it on."""
         counters = self._counters
         if msg.get_type() == "BAD_DATA":
             counters["bad_data"] += 1
@@ -392,7 +443,7 @@ class AutopilotLink:
         self._reconnect.data(t, t_monotonic)
         if msg.get_srcSystem() == self.system_id and msg.get_srcComponent() == self.fc_component_id:
             self._handle_fc(msg, t, t_monotonic)
-        self._on_message(t, msg, bytes(msg.get_msgbuf()))
+        self._on_message(t, msg, bytes(msg.get_msgbuf()) if packet is None else packet)
 
     def _handle_fc(self, msg: MavMessage, t: float, t_monotonic: float) -> None:
         msg_id = msg.get_msgId()

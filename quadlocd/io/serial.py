@@ -16,6 +16,13 @@ runs. The port counts as gone (:class:`~quadlocd.core.errors.DeviceGoneError`) o
 error, on end of file (a closed socket, a hung-up pty, an unplugged USB device) and, for a
 path, when the path no longer leads to the device that was opened (deleted, or now a symlink
 to another device), checked whenever the port has been silent for ``poll_s``.
+
+A consumer that knows its next bytes are of no use before the ``n``-th of them (the rest of a
+frame whose length is in its header) says so with :meth:`SerialPort.wake_after`: a tty read by
+the event loop then sets its termios VMIN to ``n`` (VTIME 0), and the kernel's line discipline
+reports the port readable only once ``n`` bytes are waiting (reads stay non-blocking). One
+wake-up when the frame's last byte arrives replaces one per piece of it, and the chunk is
+stamped then, so a frame's stamp is still the arrival of the read that completed it.
 """
 
 from __future__ import annotations
@@ -23,10 +30,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import termios
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import serial
 
@@ -37,6 +46,8 @@ POLL_S = 0.05
 """Read timeout of the reader thread, s: how often a silent port checks its path and stop flag."""
 MAX_CHUNK = 4096
 """Most bytes delivered in one :class:`Chunk`."""
+MAX_WAKE_AFTER = 255
+"""Largest byte count :meth:`SerialPort.wake_after` can wait for (VMIN is one byte)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,12 +85,18 @@ class SerialPort:
         self._thread: threading.Thread | None = None
         self._check: asyncio.TimerHandle | None = None
         self._last_read = time.monotonic()
+        self._termios: list[Any] | None = None  # the tty's attributes as opened
+        self._wake_after = 1
         if _is_path(url):
             fd = port.fileno()
             st = os.fstat(fd)
             self._identity = (st.st_dev, st.st_ino)
             os.set_blocking(fd, False)  # pyserial opens it so; its reads only poll
             self._fd = fd
+            try:
+                self._termios = termios.tcgetattr(fd)
+            except termios.error:  # not a tty: wake_after does nothing
+                self._termios = None
             self._loop.add_reader(fd, self._readable)
             self._check = self._loop.call_later(poll_s, self._check_silent)
         else:
@@ -122,6 +139,24 @@ class SerialPort:
         finally:
             self._on_chunk = None
             self._lost = None
+
+    def wake_after(self, n: int) -> None:
+        """Until called again, wake up for the port only once ``n`` bytes (1..255) are waiting; 1: for every byte.
+
+        A hint (module docstring): it does nothing for a port read by a thread or one that is not a
+        tty. The consumer must only ask for bytes it cannot use before the last of them arrives.
+        """
+        if not 1 <= n <= MAX_WAKE_AFTER:
+            raise ValueError(f"wake_after needs 1..{MAX_WAKE_AFTER} bytes, got {n}")
+        if n == self._wake_after or self._termios is None or self._fd is None:
+            return
+        self._wake_after = n
+        attrs = self._termios
+        cc = list(attrs[6])
+        if n > 1:
+            cc[termios.VMIN], cc[termios.VTIME] = n, 0  # VTIME 0: with a VTIME, poll ignores VMIN
+        with contextlib.suppress(termios.error):  # a vanished device: the next read reports it
+            termios.tcsetattr(self._fd, termios.TCSANOW, [*attrs[:6], cc])
 
     def write(self, data: bytes) -> None:
         """Write ``data`` (a small synchronous write); raises :class:`DeviceGoneError` on failure."""
@@ -211,6 +246,7 @@ class SerialPort:
         """Unwatch the file descriptor and close the port (idempotent)."""
         if self._fd is not None:
             self._loop.remove_reader(self._fd)
+            self.wake_after(1)  # leave the tty as it was opened
             self._fd = None
             if self._check is not None:
                 self._check.cancel()

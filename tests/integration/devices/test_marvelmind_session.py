@@ -24,7 +24,13 @@ from quadlocd.core.events import HedgePositionEvent, RangesEvent, SensorEvent
 from quadlocd.devices.marvelmind import MarvelmindSession
 from quadlocd.devices.reconnect import LinkState
 from quadlocd.io.serial import SerialPort
-from quadlocd.protocols.marvelmind import FLAG_TIMESTAMP_MS, encode_hedge_position_mm, encode_raw_distances
+from quadlocd.protocols.marvelmind import (
+    FLAG_TIMESTAMP_MS,
+    POSITION_CODES,
+    MarvelmindDecoder,
+    encode_hedge_position_mm,
+    encode_raw_distances,
+)
 from tests.integration.devices.waiting import wait_until
 
 LATENCY_S = 0.05
@@ -235,3 +241,78 @@ def test_serial_port_loop_url_round_trip() -> None:
             await port.read()
 
     asyncio.run(asyncio.wait_for(main(), 5))
+
+
+def test_one_wakeup_when_a_frame_can_be_complete_not_one_per_piece(tmp_path: Path) -> None:
+    """The port wakes up once 7 bytes (a header and a CRC) can be there, then once the frame's rest is."""
+    async def main() -> None:
+        link = tmp_path / "ttyHEDGE"
+        hedge = FakeHedge(link)
+        events: list[SensorEvent] = []
+        chunks: list[tuple[float, bytes]] = []
+        session = MarvelmindSession(str(link), 115200, lambda t, b: chunks.append((t, b)), events.append, LATENCY_S)
+        task = asyncio.create_task(session.run())
+        try:
+            await wait_until(lambda: session.health.state is LinkState.CONNECTED, what="connect")
+            frame = encode_raw_distances(HEDGE, distances(3), 3000)
+            assert len(frame) == 39  # 5 header + 32 payload + 2 CRC (protocols.md 1.4, code 0x0004)
+            os.write(hedge.master, frame[:3])
+            await asyncio.sleep(0.05)
+            assert chunks == []  # fewer bytes than any frame
+            os.write(hedge.master, frame[3:23])
+            await wait_until(lambda: len(chunks) == 1, what="the header read")
+            assert chunks[0][1] == frame[:23] and events == []
+            os.write(hedge.master, frame[23:30])
+            await asyncio.sleep(0.05)
+            assert len(chunks) == 1  # 9 of the frame's 16 missing bytes: no wake-up
+            t_last = time.time()
+            os.write(hedge.master, frame[30:])
+            await wait_until(lambda: len(events) == 1, what="the frame")
+            assert [b for _, b in chunks] == [frame[:23], frame[23:]]
+            assert isinstance(events[0], RangesEvent) and events[0].t_source == 3
+            assert t_last <= events[0].t + LATENCY_S < t_last + 0.5  # stamped when its last byte came
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+            hedge.close()
+
+    asyncio.run(asyncio.wait_for(main(), 10))
+
+
+def test_a_frame_that_gives_no_event_waits_for_the_next_frame(tmp_path: Path) -> None:
+    """With the owner decoding (the daemon), a skipped code's frame is read with the next frame's first bytes."""
+    async def main() -> None:
+        link = tmp_path / "ttyHEDGE"
+        hedge = FakeHedge(link)
+        decoder = MarvelmindDecoder()
+        decoder.skip_events = POSITION_CODES
+        events: list[SensorEvent] = []
+        chunks: list[tuple[float, bytes]] = []
+
+        def on_bytes(t: float, data: bytes) -> None:
+            chunks.append((t, data))
+            events.extend(decoder.feed_events(data, t))
+
+        session = MarvelmindSession(str(link), 115200, on_bytes, events.append, 0.0, decode=False, decoder=decoder)
+        task = asyncio.create_task(session.run())
+        try:
+            await wait_until(lambda: session.health.state is LinkState.CONNECTED, what="connect")
+            fix = encode_hedge_position_mm(4000, *position(4), FLAG_TIMESTAMP_MS, HEDGE)
+            ranges = encode_raw_distances(HEDGE, distances(4), 4000)
+            os.write(hedge.master, fix[:10])
+            await wait_until(lambda: len(chunks) == 1, what="the header read")
+            os.write(hedge.master, fix[10:])
+            await asyncio.sleep(0.05)
+            assert len(chunks) == 1 and decoder.stats.frames == 0  # the fix is complete, but gives nothing
+            t_ranges = time.time()
+            os.write(hedge.master, ranges)
+            await wait_until(lambda: bool(events), what="the ranges")
+            assert [b for _, b in chunks] == [fix[:10], fix[10:] + ranges] and decoder.stats.frames == 2
+            assert len(events) == 1 and isinstance(events[0], RangesEvent) and events[0].t >= t_ranges
+            assert session.health.counters["frames"] == 2 and session.health.counters["events"] == 0
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+            hedge.close()
+
+    asyncio.run(asyncio.wait_for(main(), 10))

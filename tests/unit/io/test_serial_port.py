@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import itertools
 import os
+import termios
 import threading
 import time
 import tty
@@ -129,3 +130,61 @@ def test_a_silent_port_whose_path_vanishes_is_gone(pty: tuple[int, Path]) -> Non
         await port.close()
 
     asyncio.run(asyncio.wait_for(main(), 10))
+
+
+def test_wake_after_holds_the_wakeup_until_that_many_bytes_wait_then_restores_the_tty(
+        pty: tuple[int, Path]) -> None:
+    master, link = pty
+
+    async def main() -> None:
+        port = await SerialPort.open(str(link), 115200)
+        got: list[Chunk] = []
+        delivery = asyncio.create_task(port.deliver(got.append))
+        port.wake_after(10)
+        os.write(master, b"12345")
+        os.write(master, b"6789")
+        await asyncio.sleep(0.1)
+        assert got == []  # 9 of 10 bytes: the kernel does not report the port readable
+        before = time.time()
+        os.write(master, b"0")
+        await until(lambda: got)
+        assert [c.data for c in got] == [b"1234567890"] and got[0].t >= before  # one read, stamped at the last byte
+        port.wake_after(1)
+        os.write(master, b"a")
+        await until(lambda: len(got) == 2)
+        assert got[1].data == b"a"
+        port.wake_after(3)
+        os.write(master, b"bc")
+        await asyncio.sleep(0.05)
+        assert len(got) == 2
+        port.wake_after(2)  # lowering the count below what waits wakes the loop at once
+        await until(lambda: len(got) == 3)
+        assert got[2].data == b"bc"
+        port.wake_after(200)
+        await port.close()
+        delivery.cancel()
+        await asyncio.gather(delivery, return_exceptions=True)
+
+    asyncio.run(asyncio.wait_for(main(), 10))
+    # closing restored the tty as pyserial opened it (VMIN 0, VTIME 0: a read returns what is there)
+    slave = os.open(link, os.O_RDWR | os.O_NOCTTY)
+    try:
+        cc = termios.tcgetattr(slave)[6]
+        assert (cc[termios.VMIN], cc[termios.VTIME]) == (0, 0)
+    finally:
+        os.close(slave)
+
+
+def test_wake_after_checks_its_count_and_is_a_no_op_without_a_tty() -> None:
+    async def main() -> None:
+        port = await SerialPort.open("loop://", 115200)
+        with pytest.raises(ValueError):
+            port.wake_after(0)
+        with pytest.raises(ValueError):
+            port.wake_after(256)
+        port.wake_after(5)  # read by a thread: nothing to set
+        port.write(b"x")
+        assert (await asyncio.wait_for(port.read(), 2.0)).data == b"x"
+        await port.close()
+
+    asyncio.run(main())
