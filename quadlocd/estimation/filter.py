@@ -45,6 +45,7 @@ When to fuse (this module) is kept apart from how (``measurements``, ``kalman``)
 from __future__ import annotations
 
 import math
+import operator
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -133,10 +134,9 @@ class _StillDetector:
         dd = (d0, d1, d2, d3, d4, d5, d0 * d0, d1 * d1, d2 * d2, d3 * d3, d4 * d4, d5 * d5)
         s = self.samples
         s.append((t, dd))
-        sums = [a + b for a, b in zip(self._sums, dd, strict=True)]
+        sums = list(map(operator.add, self._sums, dd))
         while s and s[0][0] < t - self.window_s:
-            old = s.popleft()[1]
-            sums = [a - b for a, b in zip(sums, old, strict=True)]
+            sums = list(map(operator.sub, sums, s.popleft()[1]))
         self._sums = sums
         still = False
         n = len(s)
@@ -243,7 +243,8 @@ class Estimator:
     def handle(self, event: SensorEvent) -> list[Output]:
         """Process one event (in measurement-time order) and return what it produced."""
         try:
-            return self._dispatch(event)
+            handler = self._handlers.get(type(event))
+            return handler(event) if handler is not None else self._dispatch(event)
         except EstimatorDivergenceError:
             self._restart("divergence")
             return []
@@ -256,10 +257,9 @@ class Estimator:
             self.reset_counter += 1
 
     def _dispatch(self, event: SensorEvent) -> list[Output]:
-        handler = self._handlers.get(type(event))
-        if handler is None:  # a subclass of an event type
-            handler = next((h for cls, h in self._handlers.items() if isinstance(event, cls)),
-                           self._handlers[HedgePositionEvent])
+        """An event whose type is not a key of ``_handlers``: a subclass of an event type."""
+        handler = next((h for cls, h in self._handlers.items() if isinstance(event, cls)),
+                       self._handlers[HedgePositionEvent])
         return handler(event)
 
     def _beacon_positions(self, ev: BeaconPositionsEvent) -> list[Output]:

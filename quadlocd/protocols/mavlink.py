@@ -63,12 +63,20 @@ def source_time_s(msg: MavMessage) -> float | None:
     ``time_boot_ms`` (ms; SCALED_IMU*, SCALED_PRESSURE*, ATTITUDE, SYSTEM_TIME, ...). For
     ArduPilot both are the flight controller's boot clock.
     """
-    fields = msg.get_fieldnames()
-    if "time_usec" in fields:
+    kind = _TIME_FIELD.get(type(msg))
+    if kind is None:
+        fields = msg.get_fieldnames()
+        kind = _TIME_FIELD[type(msg)] = (
+            "time_usec" if "time_usec" in fields else "time_boot_ms" if "time_boot_ms" in fields else "")
+    if kind == "time_usec":
         return float(msg.time_usec) * 1e-6
-    if "time_boot_ms" in fields:
+    if kind == "time_boot_ms":
         return float(msg.time_boot_ms) * 1e-3
     return None
+
+
+_TIME_FIELD: dict[type, str] = {}
+"""Message class -> the field :func:`source_time_s` reads ("" for none), learned on first sight."""
 
 
 def _vec(x: float, y: float, z: float, scale: float) -> Vec:

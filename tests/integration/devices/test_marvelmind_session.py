@@ -113,13 +113,22 @@ def check_events(events: list[SensorEvent], hedge: FakeHedge, ks: range) -> None
             assert hedge.t_write[k] <= arrival < hedge.t_write[k] + 1.0, (k, arrival - hedge.t_write[k])
 
 
+Reads = list[tuple[float, bytes]]
+
+
+def recording_session(tmp_path: Path) -> tuple[FakeHedge, list[SensorEvent], Reads, MarvelmindSession]:
+    """A fake hedgehog at ``tmp_path/ttyHEDGE`` and a session on it that keeps every event and every read."""
+    hedge = FakeHedge(tmp_path / "ttyHEDGE")
+    events: list[SensorEvent] = []
+    chunks: Reads = []
+    session = MarvelmindSession(str(hedge.link), 115200, lambda t, b: chunks.append((t, b)), events.append,
+                                LATENCY_S)
+    return hedge, events, chunks, session
+
+
 def test_pty_data_unplug_replug_and_path_swap(tmp_path: Path) -> None:
     async def main() -> None:
-        link = tmp_path / "ttyHEDGE"
-        hedge = FakeHedge(link)
-        events: list[SensorEvent] = []
-        chunks: list[tuple[float, bytes]] = []
-        session = MarvelmindSession(str(link), 115200, lambda t, b: chunks.append((t, b)), events.append, LATENCY_S)
+        hedge, events, chunks, session = recording_session(tmp_path)
         task = asyncio.create_task(session.run())
         try:
             await wait_until(lambda: session.health.state is LinkState.CONNECTED, what="first connect")
@@ -246,11 +255,7 @@ def test_serial_port_loop_url_round_trip() -> None:
 def test_one_wakeup_when_a_frame_can_be_complete_not_one_per_piece(tmp_path: Path) -> None:
     """The port wakes up once 7 bytes (a header and a CRC) can be there, then once the frame's rest is."""
     async def main() -> None:
-        link = tmp_path / "ttyHEDGE"
-        hedge = FakeHedge(link)
-        events: list[SensorEvent] = []
-        chunks: list[tuple[float, bytes]] = []
-        session = MarvelmindSession(str(link), 115200, lambda t, b: chunks.append((t, b)), events.append, LATENCY_S)
+        hedge, events, chunks, session = recording_session(tmp_path)
         task = asyncio.create_task(session.run())
         try:
             await wait_until(lambda: session.health.state is LinkState.CONNECTED, what="connect")
