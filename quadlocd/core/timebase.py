@@ -120,9 +120,15 @@ class FcClock:
 
     def add_arrival(self, t_fc_s: float, arrival_s: float) -> None:
         """A message stamped ``t_fc_s`` on the FC clock arrived at companion time ``arrival_s``."""
-        self._arrivals.update(t_fc_s, arrival_s)
-        if self._prune(arrival_s):
+        arrivals = self._arrivals
+        before = arrivals.offset_s
+        arrivals.update(t_fc_s, arrival_s)
+        samples = self._samples
+        if samples and samples[0][0] < arrival_s - self.window_s:
+            self._prune(arrival_s)
             self._choose_best()
+        elif arrivals.offset_s == before and self._offset is not None:
+            return  # neither the bound nor the TIMESYNC samples changed: so did not the estimate
         self._combine()
 
     def _choose_best(self) -> None:
