@@ -775,10 +775,12 @@ class Estimator:
         mlat = None
         # Our own fix is needed to initialise, for multilateration updates, and as the candidate for a
         # re-initialisation while updates are being rejected; otherwise it is not computed (it is costly).
-        returning = self.initialised and ev.t - self._last_position_t > self.p.reacquire_after_s
-        wanted = (not self.initialised or self.p.position_source is PositionSource.MULTILATERATION
+        p = self.p
+        initialised = self.mode is not Mode.ALIGNING
+        returning = initialised and ev.t - self._last_position_t > p.reacquire_after_s
+        wanted = (not initialised or p.position_source is PositionSource.MULTILATERATION
                   or self._first_rejection_t is not None or self._reject_share > 0.2 or returning)
-        if not wanted and (not self.p.strategy.position_updates or ev.t < self._next_position_t):
+        if not wanted and (ev.t < self._next_position_t or not p.strategy.position_updates):
             return []  # neither a fix nor an update is due
         known = [(a, d) for a, d in ev.ranges if a in self._beacons and math.isfinite(d) and d > 0.0]
         if len(known) >= _MIN_RANGES and wanted:

@@ -251,11 +251,13 @@ class RecordingDecoder:
         return out
 
     def _baro(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
-        t = self._fc_time(arrival_s, msg, name)
-        if t is not None and msg.press_abs == self._last_press_abs:
-            # The last event's reading again (so valid, same pressure): a duplicate, known before converting it.
+        if msg.press_abs == self._last_press_abs:
+            # The last event's reading again (so valid, same pressure): the FC re-sending its barometer's last
+            # sample (its task runs slower than the message). A duplicate, known before its time is mapped:
+            # the FC clock has the other messages' stamps (RAW_IMU alone 50 a second).
             self.counters.duplicates[Source.BARO] += 1
             return []
+        t = self._fc_time(arrival_s, msg, name)
         ev = mavlink.scaled_pressure_to_event(msg, t) if t is not None else None
         if not isinstance(ev, BaroEvent):
             self.counters.decode_errors[Source.BARO] += 1
