@@ -11,9 +11,10 @@ was read and ``raw_bytes`` the packet as received (for the recorder). Every pack
 Decoding: on a link without signing, the unsigned MAVLink 2 packets of plain types (no array or
 string field: the IMU, barometer, attitude, clock and heartbeat messages) are CRC-checked here
 and decoded by the tlog reader's per-type templates into the objects pymavlink's decoder gives
-(the same attributes), at a third of its cost; everything else (MAVLink 1, other types, damage,
-and every packet of a signed link, whose signatures pymavlink checks) goes to the codec's
-``parse_buffer``.
+(the same attributes), at a third of its cost, as long as a read starts with such packets;
+everything else (MAVLink 1, other types, damage, whatever follows the first such packet in a
+read, a packet a serial read cut short, and every packet of a signed link, whose signatures
+pymavlink checks) goes to the codec's ``parse_buffer``.
 
 The connection always speaks MAVLink 2 with the ardupilotmega dialect: pymavlink would
 otherwise start in MAVLink 1 and, on the first MAVLink 2 packet, replace its codec object,

@@ -32,12 +32,10 @@ from quadlocd.core.errors import DeviceGoneError
 from quadlocd.core.events import SensorEvent
 from quadlocd.devices.reconnect import Backoff, Health, Reconnect
 from quadlocd.io.serial import MAX_WAKE_AFTER, Chunk, SerialPort
-from quadlocd.protocols.marvelmind import CRC_LEN, HEADER_LEN, MarvelmindDecoder, frame_to_event
+from quadlocd.protocols.marvelmind import MarvelmindDecoder, frame_to_event
 
 _log = structlog.get_logger(__name__)
 
-MIN_FRAME_LEN = HEADER_LEN + CRC_LEN
-"""No frame is shorter (an empty payload), bytes."""
 
 
 class MarvelmindSession:
@@ -73,7 +71,6 @@ class MarvelmindSession:
         self.decoder = decoder if decoder is not None else MarvelmindDecoder()
         """The session's decoder (or the owner's); its ``stats`` count frames and decode errors."""
         self._hint = decode or decoder is not None  # whether self.decoder sees every byte
-        self._tail = b""  # the last decoder.buffered bytes of the stream: the incomplete frame held
         self._reconnect = Reconnect(f"marvelmind {url}", backoff)
         self._port: SerialPort | None = None
         self._counters = self._reconnect.health.counters
@@ -118,22 +115,10 @@ class MarvelmindSession:
         stats = self.decoder.stats
         counters["frames"] = stats.frames
         counters["decode_errors"] = stats.decode_errors
-        if self._hint:
-            held = self.decoder.buffered
-            self._tail = (self._tail + data)[-held:] if held else b""
-            if self._port is not None:
-                self._port.wake_after(self._wanted())
+        if self._hint and self._port is not None:
+            self._port.wake_after(self._wanted())
 
     def _wanted(self) -> int:
-        """Bytes the decoder needs before it can give anything: the rest of the frame it holds (plus the shortest
-        frame after it, when that frame gives no event), or the shortest frame."""
-        tail = self._tail
-        held = len(tail)
-        if held == 0:
-            return MIN_FRAME_LEN
-        if held < HEADER_LEN:
-            return MIN_FRAME_LEN - held
-        rest = HEADER_LEN + tail[4] + CRC_LEN - held
-        if not self._decode and tail[2] | tail[3] << 8 in self.decoder.skip_events:
-            rest += MIN_FRAME_LEN
-        return min(rest, MAX_WAKE_AFTER)
+        """Bytes the decoder needs before it can give anything (:meth:`MarvelmindDecoder.lacking`; the owner's
+        decoder gives events, the session's own frames), at most what the port can wait for."""
+        return min(self.decoder.lacking(events=not self._decode), MAX_WAKE_AFTER)

@@ -478,8 +478,9 @@ class Estimator:
         """The nominal state at an aiding measurement's time ``t``, or None if there is none to compare with.
 
         Within ``_EXTRAPOLATE_MAX_S`` of the latest IMU sample the position is carried forward with
-        the velocity (``p + v (t - t_imu)``: the acceleration over 20 ms moves it well under a
-        millimetre) and the update corrects the state at the IMU sample, whose covariance is
+        the velocity (``p + v (t - t_imu)``: what the acceleration adds is ``a dt^2 / 2``, 0.6 mm
+        for 3 m/s^2 over a 20 ms sample interval, 4 mm at the 50 ms limit; the lever arm keeps the
+        attitude of the IMU time) and the update corrects the state at the IMU sample, whose covariance is
         flushed; no extra strapdown and covariance step splits the IMU interval. Further off (a
         stalled IMU stream), the state is propagated to ``t`` with the latest IMU sample.
         """
@@ -801,7 +802,7 @@ class Estimator:
                 and self._far_from(at, mlat.p_n, mlat.cov):
             # Re-acquisition after an outage: the dead-reckoned estimate is outside what the returning,
             # self-consistent fix allows: jump to it (reset_counter says so) rather than reject it.
-            self._reposition(ev.t, mlat.p_n)
+            self._reposition(ev.t, mlat.p_n - (at.p_n - self.state.p_n))  # the fix, carried back to the IMU time
             return []
         if self.p.position_source is PositionSource.MULTILATERATION:
             if mlat is None or not mlat.ok:

@@ -22,7 +22,10 @@ frame whose length is in its header) says so with :meth:`SerialPort.wake_after`:
 the event loop then sets its termios VMIN to ``n`` (VTIME 0), and the kernel's line discipline
 reports the port readable only once ``n`` bytes are waiting (reads stay non-blocking). One
 wake-up when the frame's last byte arrives replaces one per piece of it, and the chunk is
-stamped then, so a frame's stamp is still the arrival of the read that completed it.
+stamped then, so a frame's stamp is still the arrival of the read that completed it. Some
+USB-serial drivers (``ftdi_sio``) talk to the adapter on every termios change, a blocking
+request of a millisecond or more: a change slower than ``MAX_HINT_COST_S`` switches the hint
+off for that port (logged once, ``serial_wake_hint_off``), back to a wake-up per read.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import serial
+import structlog
 
 from quadlocd.core.errors import DeviceGoneError
 from quadlocd.io import clock
@@ -48,6 +52,10 @@ MAX_CHUNK = 4096
 """Most bytes delivered in one :class:`Chunk`."""
 MAX_WAKE_AFTER = 255
 """Largest byte count :meth:`SerialPort.wake_after` can wait for (VMIN is one byte)."""
+MAX_HINT_COST_S = 0.0005
+"""A termios change slower than this (s) turns :meth:`SerialPort.wake_after` off for the port."""
+
+_log = structlog.get_logger(__name__)
 
 
 @dataclass(frozen=True, slots=True)
@@ -155,8 +163,18 @@ class SerialPort:
         cc = list(attrs[6])
         if n > 1:
             cc[termios.VMIN], cc[termios.VTIME] = n, 0  # VTIME 0: with a VTIME, poll ignores VMIN
+        start = time.perf_counter()
         with contextlib.suppress(termios.error):  # a vanished device: the next read reports it
             termios.tcsetattr(self._fd, termios.TCSANOW, [*attrs[:6], cc])
+        took = time.perf_counter() - start
+        if took > MAX_HINT_COST_S:
+            # Some USB-serial drivers (ftdi_sio) send a blocking control request for every termios change:
+            # on the event loop that costs more than the wake-ups it spares. Back to a wake-up per read.
+            with contextlib.suppress(termios.error):
+                termios.tcsetattr(self._fd, termios.TCSANOW, attrs)
+            self._termios = None
+            self._wake_after = 1
+            _log.info("serial_wake_hint_off", port=self.url, tcsetattr_ms=round(took * 1e3, 3))
 
     def write(self, data: bytes) -> None:
         """Write ``data`` (a small synchronous write); raises :class:`DeviceGoneError` on failure."""

@@ -254,7 +254,8 @@ class RecordingDecoder:
         if msg.press_abs == self._last_press_abs:
             # The last event's reading again (so valid, same pressure): the FC re-sending its barometer's last
             # sample (its task runs slower than the message). A duplicate, known before its time is mapped:
-            # the FC clock has the other messages' stamps (RAW_IMU alone 50 a second).
+            # the FC clock and the reboot check have the other messages' stamps (RAW_IMU alone 50 a second;
+            # with a millisecond-stamped IMU type a repeat could have set the minimum-latency bound, < 1 ms).
             self.counters.duplicates[Source.BARO] += 1
             return []
         t = self._fc_time(arrival_s, msg, name)

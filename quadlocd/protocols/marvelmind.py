@@ -61,6 +61,8 @@ HEADER_LEN = 5
 """Destination, type, code (2), length."""
 CRC_LEN = 2
 MAX_FRAME_LEN = HEADER_LEN + 255 + CRC_LEN
+MIN_FRAME_LEN = HEADER_LEN + CRC_LEN
+"""No frame is shorter (an empty payload), bytes."""
 """Longest possible frame (N = 255): the decoder never buffers more."""
 
 _TICK_S = 1.0 / 64.0
@@ -556,6 +558,20 @@ class MarvelmindDecoder:
     def buffered(self) -> int:
         """Bytes of an incomplete frame candidate held (always < :data:`MAX_FRAME_LEN`)."""
         return len(self._buf)
+
+    def lacking(self, events: bool) -> int:
+        """Bytes the decoder needs before it can give anything: the rest of the candidate it holds (at least the
+        rest of a header and a CRC), or the shortest frame when it holds none. ``events``: for
+        :meth:`feed_events`, where a held frame of a ``skip_events`` code gives nothing, so the shortest frame
+        after it is needed too."""
+        buf = self._buf
+        held = len(buf)
+        if held < HEADER_LEN:
+            return MIN_FRAME_LEN - held
+        rest = self._need - held
+        if events and buf[2] | buf[3] << 8 in self.skip_events:
+            rest += MIN_FRAME_LEN
+        return rest
 
     def feed(self, data: bytes) -> list[Frame]:
         """Consume ``data``; return every complete, length- and CRC-valid frame, in order."""

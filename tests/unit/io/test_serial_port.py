@@ -12,6 +12,7 @@ import time
 import tty
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -188,3 +189,35 @@ def test_wake_after_checks_its_count_and_is_a_no_op_without_a_tty() -> None:
         await port.close()
 
     asyncio.run(main())
+
+
+def test_a_driver_whose_termios_changes_are_slow_gets_a_wakeup_per_read_instead(
+        pty: tuple[int, Path], monkeypatch: pytest.MonkeyPatch) -> None:
+    """ftdi_sio sends a blocking USB request for every termios change: the hint must not block the loop each frame."""
+    master, link = pty
+    real = termios.tcsetattr
+    calls: list[int] = []
+
+    def slow_tcsetattr(fd: int, when: int, attrs: Any) -> None:
+        calls.append(fd)
+        time.sleep(0.002)  # what a USB control transfer costs
+        real(fd, when, attrs)
+
+    async def main() -> None:
+        port = await SerialPort.open(str(link), 115200)
+        got: list[Chunk] = []
+        delivery = asyncio.create_task(port.deliver(got.append))
+        monkeypatch.setattr(termios, "tcsetattr", slow_tcsetattr)
+        port.wake_after(10)
+        assert len(calls) == 2  # the change, then the attributes as opened put back
+        port.wake_after(7)
+        port.wake_after(30)
+        assert len(calls) == 2  # off for this port from then on
+        os.write(master, b"12345")
+        await until(lambda: got)  # readable at the first byte again, not after 10
+        assert got[0].data == b"12345"
+        await port.close()
+        delivery.cancel()
+        await asyncio.gather(delivery, return_exceptions=True)
+
+    asyncio.run(asyncio.wait_for(main(), 10))

@@ -776,3 +776,23 @@ def test_frame_to_event() -> None:
     empty = RawDistances(0x0004, 5, ((0, 0),) * 4, 0, 0)
     assert mm.frame_to_event(empty, 1.0) is None
     assert mm.frame_to_event(TELEMETRY_FRAME, 1.0) is None
+
+
+def test_lacking_counts_down_to_the_last_byte_of_the_held_frame() -> None:
+    """The bytes the decoder still needs, from the frame layout (protocols.md 1.4): 5-byte header, N, 2-byte CRC."""
+    payload = bytes(range(32))  # a raw-distances payload is 32 bytes (code 0x0004)
+    frame = bytes([0xFF, 0x47, 0x04, 0x00, 32]) + payload
+    frame += struct.pack("<H", ref_crc16(frame))
+    dec = MarvelmindDecoder()
+    assert dec.lacking(events=True) == 7  # nothing held: the shortest frame, a header and a CRC
+    dec.feed(frame[:3])
+    assert dec.lacking(events=True) == 4  # the rest of the header and the CRC at least
+    dec.feed(frame[3:5])
+    assert dec.lacking(events=True) == 39 - 5  # the header says 32 payload bytes
+    dec.feed(frame[5:30])
+    assert dec.lacking(events=True) == 9
+    dec.skip_events = frozenset({0x0004})
+    assert dec.lacking(events=True) == 9 + 7  # that frame gives no event: the next one is needed too
+    assert dec.lacking(events=False) == 9  # feed() returns it as a frame
+    dec.feed(frame[30:])
+    assert dec.buffered == 0 and dec.lacking(events=True) == 7
