@@ -880,7 +880,9 @@ class Estimator:
                 self._first_rejection_t = t
             elif t - self._first_rejection_t > self.p.reinit_after_rejections_s and self._last_fix is not None \
                     and t - self._last_fix[0] < 0.5:
-                self._reposition(t, self._last_fix[1])
+                t_fix, p_fix = self._last_fix
+                # The fix (up to 0.5 s old) moved with the velocity to the state's time, the latest IMU sample.
+                self._reposition(t, p_fix + self.state.v_n * ((self.t if self.t is not None else t_fix) - t_fix))
         return [status]
 
     def _far_from(self, at: NominalState, p_antenna_n: Array, cov: Array) -> bool:

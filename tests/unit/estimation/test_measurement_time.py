@@ -6,8 +6,9 @@ import math
 
 import numpy as np
 
-from quadlocd.core.frames import quat_from_euler
-from quadlocd.core.outputs import Mode
+from quadlocd.core.events import Source
+from quadlocd.core.frames import dcm_from_quat, quat_from_euler
+from quadlocd.core.outputs import AidStatus, Mode
 from quadlocd.estimation.filter import Estimator
 from quadlocd.estimation.params import EstimatorParams
 from quadlocd.estimation.state import NominalState
@@ -49,3 +50,17 @@ def test_further_off_the_state_is_propagated_to_the_measurement_and_a_stale_one_
     assert at is est.state and est.t == 100.2
     np.testing.assert_allclose(at.p_n[:2], np.array([1.0, 2.0]) + 0.2 * np.array([1.5, -0.5]), atol=1e-4)
     assert _flying(100.0)._state_at(101.0) is None  # beyond max_imu_gap_s: nothing to compare with
+
+
+def test_a_reinitialisation_after_long_rejection_moves_the_fix_to_the_state_time() -> None:
+    """After ``reinit_after_rejections_s`` of refused ranges the filter jumps to the latest fix, carried by v dt."""
+    est = _flying(100.0)
+    est._first_rejection_t = 94.0  # refusing since 6 s (> 5 s)
+    fix_at, fix = 99.7, np.array([4.0, 5.0, -1.6])  # the antenna's position 0.3 s before the state's time
+    est._last_fix = (fix_at, fix)
+    refused = AidStatus(Source.MARVELMIND, "range", 100.0, (0.9, 0.8, 1.1), (0.003, 0.003, 0.003), 5.0, False, True)
+    counter = est.reset_counter
+    est._position_status(100.0, refused)
+    antenna_n = dcm_from_quat(est.state.q_nb) @ est.p.antenna_body_m
+    np.testing.assert_allclose(est.state.p_n, fix + 0.3 * np.array([1.5, -0.5, 0.1]) - antenna_n, atol=1e-12)
+    assert est.reset_counter == counter + 1 and est.counters.resets["reposition"] == 1
