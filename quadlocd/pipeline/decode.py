@@ -30,12 +30,12 @@ from quadlocd.core.events import (
     AttitudeEvent,
     BaroEvent,
     BeaconPositionsEvent,
-    ImuEvent,
     MagEvent,
     SensorEvent,
     Source,
 )
 from quadlocd.core.timebase import FcClock
+from quadlocd.core.units import MGAUSS_TO_UT
 from quadlocd.protocols import mavlink
 from quadlocd.protocols.marvelmind import POSITION_CODES, MarvelmindDecoder
 from quadlocd.protocols.sfm3000 import Sfm3000Decoder
@@ -226,28 +226,30 @@ class RecordingDecoder:
         t = self._fc_time(arrival_s, msg, name)
         if t is None:
             return []
-        pair: tuple[ImuEvent, MagEvent | None] | None
-        if name == "RAW_IMU":
-            pair = mavlink.raw_imu_to_events(msg, t)
-        elif name == "HIGHRES_IMU":
+        mag: MagEvent | None
+        if name == "HIGHRES_IMU":
             pair = mavlink.highres_imu_to_events(msg, t)
+            if pair is None or not all(map(math.isfinite, pair[0].omega_b.tolist() + pair[0].f_b.tolist())):
+                self.counters.decode_errors[Source.IMU] += 1
+                return []
+            imu, mag = pair
+            repeat = mag is not None and tuple(mag.m_b.tolist()) == self._last_mag
         else:
-            pair = mavlink.scaled_imu_to_events(msg, t)
-        if pair is None or not all(map(math.isfinite, pair[0].omega_b.tolist() + pair[0].f_b.tolist())):
-            self.counters.decode_errors[Source.IMU] += 1
-            return []
-        imu, mag = pair
+            # Integer fields (finite by construction). The compass is read slower than the IMU is sent: a
+            # repeated reading is known from its integers (the same floats the event would hold), unbuilt.
+            key = (msg.xmag * MGAUSS_TO_UT, msg.ymag * MGAUSS_TO_UT, msg.zmag * MGAUSS_TO_UT)
+            repeat = key == self._last_mag and not (msg.xmag == 0 and msg.ymag == 0 and msg.zmag == 0)
+            convert = mavlink.raw_imu_to_events if name == "RAW_IMU" else mavlink.scaled_imu_to_events
+            imu, mag = convert(msg, t, not repeat)
         out: list[SensorEvent] = [imu]
         self.counters.events[Source.IMU] += 1
-        if isinstance(mag, MagEvent):
-            key = tuple(mag.m_b.tolist())
-            if key == self._last_mag:
-                # An identical reading is the FC re-sending its last compass sample, not a new one.
-                self.counters.duplicates[Source.MAG] += 1
-            else:
-                self._last_mag = key
-                out.append(mag)
-                self.counters.events[Source.MAG] += 1
+        if repeat:
+            # An identical reading is the FC re-sending its last compass sample, not a new one.
+            self.counters.duplicates[Source.MAG] += 1
+        elif mag is not None:
+            self._last_mag = tuple(mag.m_b.tolist())
+            out.append(mag)
+            self.counters.events[Source.MAG] += 1
         return out
 
     def _baro(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:

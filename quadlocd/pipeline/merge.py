@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import heapq
 import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from quadlocd.core.events import SensorEvent
@@ -37,7 +38,7 @@ class ReorderBuffer:
         self._released_t = float("-inf")
         self.stats = ReorderStats()
 
-    def push(self, event: SensorEvent, arrival_s: float) -> list[SensorEvent]:
+    def push(self, event: SensorEvent, arrival_s: float) -> Sequence[SensorEvent]:
         """Add an event that arrived at ``arrival_s``; return the events now due, in time order."""
         t = event.t
         heap = self._heap
@@ -47,7 +48,7 @@ class ReorderBuffer:
             heapq.heappush(heap, (t, next(self._order), event))
         until = arrival_s - self.horizon_s
         if not heap or heap[0][0] > until:
-            return []
+            return ()
         return self.release_until(until)
 
     def release_until(self, t_s: float) -> list[SensorEvent]:

@@ -66,7 +66,8 @@ class Pipeline:
         events = self.decoder.feed_packet(arrival_s, packet)
         if events is None:
             return False
-        self._push(arrival_s, events)
+        if events:
+            self._push(arrival_s, events)
         return True
 
     def feed_device(self, arrival_s: float, kind: int, data: bytes) -> None:
@@ -74,12 +75,12 @@ class Pipeline:
         self._push(arrival_s, self.decoder.feed_device(arrival_s, kind, data))
 
     def _push(self, arrival_s: float, events: list[SensorEvent]) -> None:
-        tap = self._on_event
+        tap, push, process = self._on_event, self.buffer.push, self._process
         for event in events:
             if tap is not None:
                 tap(event)
-            for due in self.buffer.push(event, arrival_s):
-                self._process(due)
+            for due in push(event, arrival_s):
+                process(due)
 
     def finish(self) -> None:
         """End of input: fuse what the reorder buffer still holds."""

@@ -83,8 +83,10 @@ def _vec(x: float, y: float, z: float, scale: float) -> Vec:
     return np.array([x * scale, y * scale, z * scale], dtype=np.float64)
 
 
-def _int_imu_events(msg: MavMessage, t: float, t_source: float) -> tuple[ImuEvent, MagEvent | None]:
-    """Events of the int16 IMU messages (mG, mrad/s, mgauss, cdegC; 0 cdegC = no temperature)."""
+def _int_imu_events(msg: MavMessage, t: float, t_source: float,
+                    with_mag: bool = True) -> tuple[ImuEvent, MagEvent | None]:
+    """Events of the int16 IMU messages (mG, mrad/s, mgauss, cdegC; 0 cdegC = no temperature); no MagEvent
+    unless ``with_mag``."""
     temperature_c = None if msg.temperature == 0 else msg.temperature * CDEG_TO_DEG
     imu = ImuEvent(
         t=t,
@@ -93,26 +95,26 @@ def _int_imu_events(msg: MavMessage, t: float, t_source: float) -> tuple[ImuEven
         t_source=t_source,
         temperature_c=temperature_c,
     )
-    if msg.xmag == 0 and msg.ymag == 0 and msg.zmag == 0:
+    if not with_mag or (msg.xmag == 0 and msg.ymag == 0 and msg.zmag == 0):
         return imu, None  # ArduPilot sends zeros when it has no compass
     return imu, MagEvent(t=t, m_b=_vec(msg.xmag, msg.ymag, msg.zmag, MGAUSS_TO_UT), t_source=t_source)
 
 
-def raw_imu_to_events(msg: MavMessage, t: float) -> tuple[ImuEvent, MagEvent | None]:
+def raw_imu_to_events(msg: MavMessage, t: float, with_mag: bool = True) -> tuple[ImuEvent, MagEvent | None]:
     """RAW_IMU -> (ImuEvent, MagEvent), FRD; ``t_source`` = time_usec / 1e6 (FC boot clock).
 
-    The MagEvent is None when all three magnetometer fields are 0 (no compass). The integer
-    fields cannot be NaN, so there is no None result.
+    The MagEvent is None when all three magnetometer fields are 0 (no compass), or when not
+    ``with_mag``. The integer fields cannot be NaN, so there is no None result.
     """
-    return _int_imu_events(msg, t, float(msg.time_usec) * 1e-6)
+    return _int_imu_events(msg, t, float(msg.time_usec) * 1e-6, with_mag)
 
 
-def scaled_imu_to_events(msg: MavMessage, t: float) -> tuple[ImuEvent, MagEvent | None]:
+def scaled_imu_to_events(msg: MavMessage, t: float, with_mag: bool = True) -> tuple[ImuEvent, MagEvent | None]:
     """SCALED_IMU / SCALED_IMU2 / SCALED_IMU3 -> events as :func:`raw_imu_to_events`.
 
     ``t_source`` = time_boot_ms / 1e3 (FC boot clock).
     """
-    return _int_imu_events(msg, t, float(msg.time_boot_ms) * 1e-3)
+    return _int_imu_events(msg, t, float(msg.time_boot_ms) * 1e-3, with_mag)
 
 
 def highres_imu_to_events(msg: MavMessage, t: float) -> tuple[ImuEvent, MagEvent | None] | None:

@@ -16,8 +16,8 @@ def _ev(t: float) -> BaroEvent:
 
 def test_releases_in_time_order_after_the_horizon():
     buf = ReorderBuffer(0.1)
-    assert buf.push(_ev(1.00), 1.00) == []
-    assert buf.push(_ev(0.96), 1.05) == []  # measured earlier, arrived later (latency)
+    assert buf.push(_ev(1.00), 1.00) == ()
+    assert buf.push(_ev(0.96), 1.05) == ()  # measured earlier, arrived later (latency)
     out = buf.push(_ev(1.10), 1.12)  # 1.12 - 0.1 = 1.02: releases 0.96 and 1.00
     assert [e.t for e in out] == [0.96, 1.00]
     assert [e.t for e in buf.flush()] == [1.10]
@@ -27,7 +27,7 @@ def test_late_event_is_counted_and_dropped():
     buf = ReorderBuffer(0.05)
     buf.push(_ev(1.0), 1.0)
     assert [e.t for e in buf.push(_ev(1.1), 1.2)] == [1.0, 1.1]
-    assert buf.push(_ev(1.05), 1.21) == []  # older than what was released
+    assert buf.push(_ev(1.05), 1.21) == ()  # older than what was released
     assert buf.stats.late == 1 and len(buf) == 0
 
 
