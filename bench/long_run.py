@@ -8,7 +8,8 @@ whole truth in memory: about 1 GB for 2 hours). Reported per 10-minute segment a
 horizontal-position NEES ``(e_n/s_n)^2 + (e_e/s_e)^2`` (2 dof; consistent: mean ~2, at most
 ~1 % of epochs above the 99 % quantile 9.21), its share above 9.21, the resets, and the
 outage errors. Bounds checked as in the scenario tests: mean NEES within [0.5, 4], <= 5 % above
-the 99 % quantile, no filter restart.
+the 99 % quantile, no filter restart. Also reported, not bounded: the height's NEES ``(e_d/s_d)^2``
+(1 dof) while aided and inside outages, and the share of outage epochs within 3 sigma of the height.
 """
 
 from __future__ import annotations
@@ -58,6 +59,7 @@ def main() -> int:
     ref_e = np.interp(t, ref.t, ref.p_n[:, 1])
     en, ee = p[:, 0] - ref_n, p[:, 1] - ref_e
     nees = (en / std[:, 0]) ** 2 + (ee / std[:, 1]) ** 2
+    nees_d = ((p[:, 2] - np.interp(t, ref.t, ref.p_n[:, 2])) / std[:, 2]) ** 2
     horiz = np.hypot(en, ee)
     print(f"machine: {machine()}; {time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC")
     print(f"{summary.flight_s / 3600:.2f} h of flight (simulated in {t_sim:.0f} s, replayed in {summary.wall_s:.0f} s, "
@@ -81,6 +83,8 @@ def main() -> int:
     ok = 0.5 <= mean <= 4.0 and above <= 0.05 and not restarts
     print(f"overall: horizontal RMS {np.sqrt(np.mean(horiz ** 2)):.3f} m, outage mean {horiz[outage].mean():.3f} m, "
           f"NEES mean {mean:.2f}, {100 * above:.1f} % above 9.21 -> {'within bounds' if ok else 'OUT OF BOUNDS'}")
+    print(f"height (not bounded): NEES mean {nees_d[~outage].mean():.2f} aided, {nees_d[outage].mean():.2f} in outages "
+          f"(1 dof); {100 * np.mean(nees_d[outage] <= 9.0):.1f} % of outage epochs within 3 sigma")
     return 0 if ok else 1
 
 

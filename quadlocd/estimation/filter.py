@@ -674,7 +674,23 @@ class Estimator:
             return []
         self._next_baro_t = ev.t + 1.0 / self.p.baro_update_hz
         m = baro_height(at, h, self._baro_offset, self.p.baro_sigma_m)
-        return [self._fuse_sequential(Source.BARO, "height", ev.t, m, [self.p.velocity_gate_sigma])]
+        status = self._fuse_sequential(Source.BARO, "height", ev.t, m, [self.p.velocity_gate_sigma])
+        if self.mode is not Mode.AIDED:
+            self._floor_baro_height(ev.t)
+        return [status]
+
+    def _floor_baro_height(self, t: float) -> None:
+        """Keep the down variance at least the baro offset's own error while only the barometer holds the height.
+
+        The updates treat each baro sample's error as independent, but most of it is common to all of them:
+        the learned offset's error, ``baro_offset_sigma_m``, which grows as a random walk by
+        ``baro_drift_m_per_min`` after one minute since the offset was last learned. As a consider term it
+        floors the down variance (a rank-one addition: P stays positive definite); the state is untouched.
+        """
+        p = self.p
+        since_min = 0.0 if self._baro_offset_t is None else max(0.0, t - self._baro_offset_t) / 60.0
+        floor = p.baro_offset_sigma_m ** 2 + p.baro_drift_m_per_min ** 2 * since_min
+        self.P[2, 2] = max(float(self.P[2, 2]), floor)
 
     def _flow_calibration(self) -> FlowCalibration | None:
         if not self.p.strategy.calibrated:

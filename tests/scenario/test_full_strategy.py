@@ -55,7 +55,8 @@ def test_clean_flight_is_accurate_and_consistent(simulate):
 
 def test_outlier_burst_is_rejected_and_outage_ends_without_a_jump(simulate):
     """GIVEN an outlier burst and a 10 s outage WHEN replayed THEN outliers are refused, the error stays small
-    during the burst, and the return of the ranges moves the estimate by less than 3 sigma."""
+    during the burst, the height sigma covers the height error in the outage, and the return of the ranges moves
+    the estimate by less than 3 sigma."""
     flight, cfg = simulate(laps(repeat=2, faults=FAULTS), 12)
     r = replay_flight(flight, cfg)
     t = r.flight_time()
@@ -69,6 +70,10 @@ def test_outlier_burst_is_rejected_and_outage_ends_without_a_jump(simulate):
     inside = (t >= 80.2) & (t < 90.0)
     sigma_h = np.hypot(est["std_north"], est["std_east"])
     assert sigma_h[inside][-1] > 2.0 * sigma_h[inside][0]
+    # Only the barometer holds the height: its sigma covers the height error (the offset learned while aided
+    # is common to every baro sample, so repeated updates must not shrink the sigma below its error).
+    e_down = est["down"][inside] - r.truth_at("down")[inside]
+    assert float(np.mean(np.abs(e_down) <= 3.0 * est["std_down"][inside])) >= 0.95
     k = int(np.searchsorted(t, 90.0 + 45e-3))  # the first ranges measured after the outage
     window = slice(k - 1, k + 25)  # half a second of corrections
     dt = np.diff(est["t"][window])
