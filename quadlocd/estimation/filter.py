@@ -541,9 +541,12 @@ class Estimator:
     def _solution(self) -> NavSolution:
         assert self.t is not None
         st = self.state
+        P = self.P.copy()
+        if self.mode is not Mode.AIDED:
+            P[2, 2] += self._baro_consider_variance()
         return NavSolution(
             t=self.t, p_n=st.p_n.copy(), v_n=st.v_n.copy(), q_nb=st.q_nb.copy(),
-            euler=_euler(st.q_nb), P=self.P.copy(), mode=self.mode,
+            euler=_euler(st.q_nb), P=P, mode=self.mode,
             since_position_s=self.t - self._last_position_t, reset_counter=self.reset_counter,
         )
 
@@ -674,23 +677,23 @@ class Estimator:
             return []
         self._next_baro_t = ev.t + 1.0 / self.p.baro_update_hz
         m = baro_height(at, h, self._baro_offset, self.p.baro_sigma_m)
-        status = self._fuse_sequential(Source.BARO, "height", ev.t, m, [self.p.velocity_gate_sigma])
-        if self.mode is not Mode.AIDED:
-            self._floor_baro_height(ev.t)
-        return [status]
+        return [self._fuse_sequential(Source.BARO, "height", ev.t, m, [self.p.velocity_gate_sigma])]
 
-    def _floor_baro_height(self, t: float) -> None:
-        """Keep the down variance at least the baro offset's own error while only the barometer holds the height.
+    def _baro_consider_variance(self) -> float:
+        """Variance (m^2) the reported height lacks while only the barometer holds it, 0 otherwise.
 
-        The updates treat each baro sample's error as independent, but most of it is common to all of them:
-        the learned offset's error, ``baro_offset_sigma_m``, which grows as a random walk by
-        ``baro_drift_m_per_min`` after one minute since the offset was last learned. As a consider term it
-        floors the down variance (a rank-one addition: P stays positive definite); the state is untouched.
+        The baro updates treat each sample's error as independent, which is right for the gain (the
+        white part averages) but not for the error: most of it is common to all of them, the learned
+        offset's own error, ``baro_offset_sigma_m``, which grows as a random walk by
+        ``baro_drift_m_per_min`` after one minute since the offset was last learned. A consider term,
+        like the horizontal dead-reckoning growth: added to the reported down variance only; the
+        filter's own covariance, its gains and its estimate are untouched.
         """
+        if self.mode is Mode.AIDED or self._baro_offset_t is None or self.t is None:
+            return 0.0
         p = self.p
-        since_min = 0.0 if self._baro_offset_t is None else max(0.0, t - self._baro_offset_t) / 60.0
-        floor = p.baro_offset_sigma_m ** 2 + p.baro_drift_m_per_min ** 2 * since_min
-        self.P[2, 2] = max(float(self.P[2, 2]), floor)
+        since_min = max(0.0, self.t - self._baro_offset_t) / 60.0
+        return p.baro_offset_sigma_m ** 2 + p.baro_drift_m_per_min ** 2 * since_min
 
     def _flow_calibration(self) -> FlowCalibration | None:
         if not self.p.strategy.calibrated:

@@ -143,8 +143,8 @@ class EstimatorParams:
     baro_offset_sigma_m: float = 0.2
     """Error of the learned baro offset once learning stops (no ultrasonic height), m: the barometer's slowly
     varying errors (rotor wash with thrust, the board warming, HVAC) move its height by this much over the tens
-    of seconds the offset averages. Without ultrasonic height, the height variance is kept at least this large
-    (grown by ``baro_drift_m_per_min``): repeated baro updates do not average a common error away."""
+    of seconds the offset averages. Without ultrasonic height its square (grown by ``baro_drift_m_per_min``) is
+    added to the reported down variance: repeated baro updates do not average a common error away."""
     baro_drift_m_per_min: float = 0.2
     """Growth of that error after one minute without ultrasonic height, m (random walk: sqrt(minutes) times this)."""
     # Stillness (ZUPT/ZARU) and alignment.
