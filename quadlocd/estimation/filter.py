@@ -302,12 +302,6 @@ class Estimator:
         c_nb = dcm_from_quat(st.q_nb)
         st.b_g = w_mean - c_nb.T @ self._omega_ie_n if still_long else np.zeros(3)
         P = np.zeros((N_STATES, N_STATES))
-        if self._last_fix is not None:
-            st.p_n = self._last_fix[1] - c_nb @ self._antenna
-            sp = p.init_sigma_position_m
-        else:
-            sp = p.unknown_position_sigma_m
-        P[DP, DP] = np.eye(3) * sp**2
         sigma_v, sigma_tilt = p.init_sigma_velocity_mps, p.init_sigma_attitude_rad
         if not still_long:
             # Moving: the mean specific force holds the manoeuvre's acceleration too (a tilt error of a
@@ -317,6 +311,12 @@ class Estimator:
             sigma_v = 1.0 if track is None else 0.3
             if track is not None:
                 st.v_n = track
+        if self._last_fix is not None:
+            st.p_n = self._initial_fix(t, st.v_n) - c_nb @ self._antenna
+            sp = p.init_sigma_position_m
+        else:
+            sp = p.unknown_position_sigma_m
+        P[DP, DP] = np.eye(3) * sp**2
         P[DV, DV] = np.eye(3) * sigma_v**2
         P[PSI, PSI] = np.diag([sigma_tilt**2, sigma_tilt**2, sigma_yaw**2])
         P[BG, BG] = np.eye(3) * p.init_sigma_gyro_bias_radps**2
@@ -780,15 +780,32 @@ class Estimator:
         if not self.initialised:
             self._recent_fixes.append((t, p_antenna_n))
 
+    def _initial_fix(self, t: float, v_n: Array, window_s: float = 1.0) -> Array:
+        """Antenna position (NED, m) to initialise at ``t``: the median of the fixes of the last ``window_s``,
+        each carried to ``t`` with ``v_n``; the latest fix when there are fewer than three.
+
+        One fix can be far off (a range through a reflection, a beacon blocked): starting from it would
+        put the filter a metre away with a 10 cm sigma, until the updates it then refuses widen it again.
+        The median of a second of fixes is not moved by a few such outliers.
+        """
+        assert self._last_fix is not None
+        fixes = [(tf, pf) for tf, pf in self._recent_fixes if t - window_s <= tf <= t]
+        if len(fixes) < 3:
+            return self._last_fix[1] + v_n * (t - self._last_fix[0])
+        return np.median(np.array([pf + v_n * (t - tf) for tf, pf in fixes]), axis=0)
+
     def _fix_velocity(self, t: float, window_s: float = 0.5) -> Array | None:
-        """NED velocity (m/s): least-squares slope of the fixes of the last ``window_s`` before ``t``, or None."""
+        """NED velocity (m/s) of the fixes of the last ``window_s`` before ``t``, or None: per axis the median of
+        the slopes between every pair of fixes (Theil-Sen), which a few fixes far off do not move."""
         fixes = [(tf, pf) for tf, pf in self._recent_fixes if t - window_s <= tf <= t]
         if len(fixes) < 5 or fixes[-1][0] - fixes[0][0] < 0.5 * window_s:
             return None
         ts = np.array([tf for tf, _ in fixes])
         ps = np.array([pf for _, pf in fixes])
-        dt = ts - ts.mean()
-        return np.asarray((dt @ (ps - ps.mean(axis=0))) / float(dt @ dt), dtype=float)
+        i, j = np.triu_indices(len(ts), 1)
+        dt = ts[j] - ts[i]
+        apart = dt > 1e-3
+        return np.asarray(np.median((ps[j] - ps[i])[apart] / dt[apart, None], axis=0), dtype=float)
 
     def _ranges(self, ev: RangesEvent) -> list[Output]:
         self._seen_marvelmind = True
