@@ -65,7 +65,7 @@ from quadlocd.protocols.tlog import (
 _log = structlog.get_logger("quadlocd.daemon")
 
 ORIGIN_RETRY_S: Final = 2.0
-"""Resend SET_GPS_GLOBAL_ORIGIN this often (wall s) until the FC confirms it with GPS_GLOBAL_ORIGIN."""
+"""Until the FC reports our origin, send SET_GPS_GLOBAL_ORIGIN and ask for GPS_GLOBAL_ORIGIN this often, wall s."""
 HOUSEKEEPING_S: Final = 0.1
 """Period of the health checks, wall s."""
 LATENCY_SAMPLES: Final = 20_000
@@ -109,6 +109,9 @@ class DaemonStats:
     send_errors: int = 0
     origin_sent: int = 0
     origin_confirmed: int = 0
+    """FC boots whose origin was seen to be ours (one per boot)."""
+    origin_mismatch: int = 0
+    """FC boots that reported an origin other than ours."""
     statustexts: int = 0
     notices: Counter[str] = field(default_factory=Counter)
     latencies_s: np.ndarray = field(default_factory=lambda: np.zeros(LATENCY_SAMPLES))
@@ -178,6 +181,8 @@ class Daemon:
         self._imu_in = 0
         self._imu_fused = 0
         self._origin_confirmed = False
+        """The FC reported its origin this boot (ours or not: :attr:`_origin_ours`)."""
+        self._origin_ours = False
         self._next_origin = 0.0
         self._home_sent = False
         self._pending_solution: NavSolution | None = None
@@ -204,11 +209,34 @@ class Daemon:
         t = self._stamp(t)
         self._record(t, raw)
         if msg.get_type() == "GPS_GLOBAL_ORIGIN" and not self._origin_confirmed:
-            self._origin_confirmed = True
-            self.stats.origin_confirmed += 1
-            _log.info("flight controller origin set", lat=msg.latitude * 1e-7, lon=msg.longitude * 1e-7,
-                      alt_m=msg.altitude * 1e-3)
+            self._fc_origin(msg)
         self.pipeline.feed_packet(t, raw)  # as replay feeds the recorded packet (False: a type it does not read)
+
+    def _fc_origin(self, msg: mavlink.MavMessage) -> None:
+        """The FC's GPS_GLOBAL_ORIGIN (degE7, mm): ours (confirmed for this boot), or another one, which
+        ArduPilot keeps until it reboots (our NED estimates would then be read from the wrong point)."""
+        if msg.get_srcSystem() != self.cfg.mavlink.system_id or msg.get_srcComponent() != self.link.fc_component_id:
+            return
+        self._origin_confirmed = True
+        self._origin_ours = (msg.latitude, msg.longitude, msg.altitude) == self._origin_ints()
+        fields = {"lat": msg.latitude * 1e-7, "lon": msg.longitude * 1e-7, "alt_m": msg.altitude * 1e-3}
+        if self._origin_ours:
+            self.stats.origin_confirmed += 1
+            _log.info("flight controller origin set", **fields)
+            return
+        self.stats.origin_mismatch += 1
+        self._notify(Notice(2, "QL: FC origin is not [origin]; reboot FC", "flight controller origin differs",
+                            {**fields, "expected": self._origin_ints()}))
+
+    def _origin_ints(self) -> tuple[int, int, int]:
+        """Our ``[origin]`` as SET_GPS_GLOBAL_ORIGIN carries it: degE7, degE7, mm."""
+        m = self._origin_message()
+        return m.latitude, m.longitude, m.altitude
+
+    def _origin_message(self) -> mavlink.MavMessage:
+        o = self.cfg.origin
+        return mavlink.build_set_gps_global_origin(self.cfg.mavlink.system_id, o.lat_deg, o.lon_deg, o.alt_m,
+                                                   round(clock.now() * 1e6))
 
     def _on_sent(self, t: float, packet: bytes) -> None:
         t = self._stamp(t)
@@ -239,6 +267,7 @@ class Daemon:
 
     def _on_fc_reboot(self, reason: str) -> None:
         self._origin_confirmed = False
+        self._origin_ours = False
         self._home_sent = False
         self._next_origin = 0.0
         self._notify(Notice(4, "QL: FC rebooted, resending origin", "flight controller reboot", {"reason": reason}))
@@ -303,7 +332,12 @@ class Daemon:
     # -- housekeeping -----------------------------------------------------------------------
 
     def _origin(self) -> None:
-        """Send the origin until the FC confirms it, then home once."""
+        """Until the FC reports its origin, send ours and ask for the FC's; then home once.
+
+        ArduPilot takes an origin once per boot and announces it once, so the announcement alone can be
+        lost for good (a datagram dropped); asking (MAV_CMD_REQUEST_MESSAGE) is answered every time once an
+        origin is set, and tells whether it is ours.
+        """
         if not self.cfg.output.send_origin or not self.link.fc_alive:
             return
         o = self.cfg.origin
@@ -311,10 +345,11 @@ class Daemon:
         try:
             if not self._origin_confirmed and now >= self._next_origin:
                 self._next_origin = now + ORIGIN_RETRY_S
-                self.link.send(mavlink.build_set_gps_global_origin(self.cfg.mavlink.system_id, o.lat_deg, o.lon_deg,
-                                                                   o.alt_m, round(clock.now() * 1e6)))
+                m = self.cfg.mavlink
+                self.link.send_many((self._origin_message(), mavlink.build_command_long_request_message(
+                    m.system_id, self.link.fc_component_id, mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)))
                 self.stats.origin_sent += 1
-            elif self._origin_confirmed and not self._home_sent:
+            elif self._origin_confirmed and self._origin_ours and not self._home_sent:
                 self._home_sent = True
                 self.link.send(mavlink.build_command_long_do_set_home(self.cfg.mavlink.system_id, 1, o.lat_deg,
                                                                       o.lon_deg, o.alt_m))

@@ -15,7 +15,8 @@ interfaces.md section 3; ``quadlocd evaluate --truth DIR/truth.csv --estimate DI
 reproduces the summary) and, with matplotlib installed, the plots of ``quadlocd evaluate --plots``.
 
 Exit 0 when the daemon fed the flight controller (>= 90 % of the expected messages) with a
-horizontal RMS error of at most 0.10 m while the beacons were heard; 1 otherwise.
+horizontal RMS error of at most 0.10 m while the beacons were heard, and the flight controller
+reported our origin on each of its boots; 1 otherwise.
 """
 
 from __future__ import annotations
@@ -158,7 +159,10 @@ def _verdict(h: Harness, d: Daemon, workdir: Path, keep: bool, rate_hz: float, s
           f"{max_outage:.3f} m during and just after the ultrasonic outage")
     if lat is not None:
         print(f"daemon latency, IMU arrival to message sent: p50 {lat[0]:.2f} ms, p99 {lat[1]:.2f} ms")
-    print(f"origin sent {d.stats.origin_sent}x, confirmed {d.stats.origin_confirmed}x; STATUSTEXT "
+    boots = 1 + (h.fc_log.reboots if h.fc_log is not None else 0)
+    origin_ok = d.stats.origin_confirmed >= boots and not d.stats.origin_mismatch
+    print(f"origin sent {d.stats.origin_sent}x, confirmed {d.stats.origin_confirmed}x for {boots} FC boot"
+          f"{'s' if boots > 1 else ''}{'' if origin_ok else ' (NOT CONFIRMED)'}; STATUSTEXT "
           f"{d.stats.statustexts}; transitions: " + ", ".join(f"{k} {v}" for k, v in sorted(d.stats.notices.items())))
     if keep:
         try:
@@ -170,7 +174,7 @@ def _verdict(h: Harness, d: Daemon, workdir: Path, keep: bool, rate_hz: float, s
             print(f"no plots: {exc}")
         print(f"files in {workdir}: recordings/, truth.csv, vision.csv")
     print(f"done in {time.perf_counter() - started:.0f} s")
-    ok = fraction >= PASS_FRACTION and rms_aided <= PASS_RMS_M
-    print("demo " + ("passed" if ok else f"FAILED (needs >= {100 * PASS_FRACTION:.0f} % of the messages and "
-                                         f"RMS <= {PASS_RMS_M} m)"))
+    ok = fraction >= PASS_FRACTION and rms_aided <= PASS_RMS_M and origin_ok
+    print("demo " + ("passed" if ok else f"FAILED (needs >= {100 * PASS_FRACTION:.0f} % of the messages, "
+                                         f"RMS <= {PASS_RMS_M} m and the origin confirmed on every FC boot)"))
     return 0 if ok else 1

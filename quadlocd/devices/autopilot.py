@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import socket
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -94,6 +95,10 @@ TIMESYNC_PENDING_S: Final = 5.0
 """TIMESYNC requests unanswered for this long are forgotten, s."""
 SIGNING_KEY_LEN: Final = 32
 """MAVLink 2 signing key length, bytes."""
+UDP_RCVBUF_BYTES: Final = 2 * 1024 * 1024
+"""Receive buffer asked for on a UDP link, bytes: the default (~208 KiB, about 200 small datagrams on Linux,
+which charges each one ~1 KiB) overflows after about a second of the FC's stream while the event loop is
+busy; this holds ten times as long. Linux caps it at ``net.core.rmem_max`` (docs/daemon.md)."""
 
 _READ_SIZE = 65535  # bytes per read: any UDP datagram, or all a serial port holds
 _READER_POLL_S = 0.002
@@ -156,6 +161,18 @@ def parse_unsigned(mav: MAVLink, data: bytes) -> list[tuple[MavMessage, bytes | 
     if pos < n:
         out.extend((msg, None) for msg in mav.parse_buffer(data[pos:] if pos else data) or ())
     return out
+
+
+def grow_receive_buffer(sock: socket.socket, size: int) -> int:
+    """Ask for a ``size``-byte receive buffer on ``sock``; the bytes the kernel gives (Linux reports twice what
+    it was asked, the bookkeeping included, and caps the request at ``net.core.rmem_max``). Warns once when
+    the cap leaves less than asked."""
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+    got = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    if got < size:
+        _log.warning("udp receive buffer smaller than asked", asked_bytes=size, got_bytes=got,
+                     fix=f"sysctl -w net.core.rmem_max={size} (docs/daemon.md)")
+    return got
 
 
 # -- the link ----------------------------------------------------------------------------------
@@ -323,6 +340,9 @@ class AutopilotLink:
         conn.first_byte = False  # never auto-switch versions (which would replace mav)
         if self.signing_key is not None:
             conn.setup_signing(self.signing_key, sign_outgoing=True, allow_unsigned_callback=_allow_unsigned)
+        sock = getattr(conn, "port", None)
+        if isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM:
+            self._counters["rcvbuf_bytes"] = grow_receive_buffer(sock, UDP_RCVBUF_BYTES)
         return conn
 
     async def _serve(self, conn: Any) -> None:

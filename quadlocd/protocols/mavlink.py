@@ -376,6 +376,15 @@ def build_command_long_set_message_interval(
 
 
 
+def build_command_long_request_message(target_system: int, target_component: int, msg_id: int) -> MavMessage:
+    """COMMAND_LONG MAV_CMD_REQUEST_MESSAGE: param1 = the message id to send once (ArduPilot sends it on the
+    link the command came in on; GPS_GLOBAL_ORIGIN only once an origin is set)."""
+    return mavlink2.MAVLink_command_long_message(
+        target_system, target_component, mavlink2.MAV_CMD_REQUEST_MESSAGE, 0,
+        float(msg_id), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+    )
+
+
 def build_command_long_do_set_home(target_system: int, target_component: int, lat_deg: float, lon_deg: float,
                                    alt_m: float) -> MavMessage:
     """COMMAND_LONG MAV_CMD_DO_SET_HOME: param1 = 0 (use the given location), param5/6 latitude and

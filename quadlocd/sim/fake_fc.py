@@ -86,11 +86,14 @@ class _Protocol(asyncio.DatagramProtocol):
 class FakeFlightController:
     """See the module docstring. ``t_end_s``: stop streaming at this flight time (s)."""
 
-    def __init__(self, flight: Flight, clock: ScaledClock, daemon_port: int, *, t_end_s: float | None = None,
-                 signing_key: bytes | None = None, link_loss: list[tuple[float, float]] | None = None) -> None:
+    def __init__(self, flight: Flight, daemon_port: int, *, t_end_s: float | None = None,
+                 signing_key: bytes | None = None, link_loss: list[tuple[float, float]] | None = None,
+                 drop_origin_replies: int = 0) -> None:
         self.flight = flight
-        self.clock = clock
+        self.clock: ScaledClock | None = None
         self.daemon_port = daemon_port
+        self.drop_origin_replies = drop_origin_replies
+        """GPS_GLOBAL_ORIGIN replies to leave unsent (a datagram lost on the way), the first ones."""
         self.t_end_s = float(flight.truth.t[-1]) if t_end_s is None else t_end_s
         self.link_loss = link_loss or []
         self.log = FcLog()
@@ -112,9 +115,23 @@ class FakeFlightController:
                 m.signing.sign_outgoing = m is not self._rx
         self._transport: asyncio.DatagramTransport | None = None
         self._last_vision_t: float | None = None
+        # The whole stream packed now, before the flight clock runs: packing takes a while (~30 µs a message),
+        # and a stream that started after it would go out as one burst of everything due meanwhile, seconds
+        # of messages at once, which no FC sends (it overflowed the daemon's receive buffer at the start).
+        data = flight.sensors
+        self._sends = [s for s in fc_schedule(flight.scenario, flight.truth, data) if s[0] < self.t_end_s]
+        boot = self._boot.boot_time(np.array([s[0] for s in self._sends]))
+        imu_boot = self._boot.boot_time(data.imu_t)
+        mag_idx = np.searchsorted(data.mag_t, data.imu_t, side="right") - 1
+        self._packets = [self._pack(fc_message(kind, i, float(boot[k]), data,
+                                               float(imu_boot[i]) if kind == FC_IMU else 0.0,
+                                               int(mag_idx[i]) if kind == FC_IMU else 0))
+                         for k, (_, kind, i) in enumerate(self._sends)]
+        self._names = [_KIND_NAMES[kind] for _, kind, _ in self._sends]
 
     def flight_time(self) -> float:
         """Seconds since the flight's start on the harness clock."""
+        assert self.clock is not None, "the fake FC is not running"
         return self.clock() - self._start_unix
 
     def _silent(self, t: float) -> bool:
@@ -126,23 +143,16 @@ class FakeFlightController:
         """The FC boot clock (s) at flight time ``t``."""
         return float(self._boot.boot_time(np.array([t]))[0])
 
-    async def run(self) -> None:
-        """Stream the flight until ``t_end_s`` (or cancelled)."""
+    async def run(self, clock: ScaledClock) -> None:
+        """Stream the flight on ``clock`` (which reads the flight's start at its first instant) until
+        ``t_end_s`` (or cancelled)."""
+        self.clock = clock
+        self._start_unix = clock.start_unix_s
         loop = asyncio.get_running_loop()
         transport, _ = await loop.create_datagram_endpoint(
             lambda: _Protocol(self), local_addr=("127.0.0.1", 0), remote_addr=("127.0.0.1", self.daemon_port))
         self._transport = transport
-        data = self.flight.sensors
-        sends = [s for s in fc_schedule(self.flight.scenario, self.flight.truth, data) if s[0] < self.t_end_s]
-        send_t = np.array([s[0] for s in sends])
-        boot = self._boot.boot_time(send_t)
-        imu_boot = self._boot.boot_time(data.imu_t)
-        mag_idx = np.searchsorted(data.mag_t, data.imu_t, side="right") - 1
-        # Packed ahead, in send order (sequence numbers as sent), so streaming costs one sendto each.
-        packets = [self._pack(fc_message(kind, i, float(boot[k]), data, float(imu_boot[i]) if kind == FC_IMU else 0.0,
-                                         int(mag_idx[i]) if kind == FC_IMU else 0))
-                   for k, (_, kind, i) in enumerate(sends)]
-        names = [_KIND_NAMES[kind] for _, kind, _ in sends]
+        sends, packets, names = self._sends, self._packets, self._names
         next_reboot = 0
         k = 0
         try:
@@ -159,7 +169,7 @@ class FakeFlightController:
                         self._sendto(packets[k])
                     k += 1
                 if k < len(sends):
-                    await asyncio.sleep(max(0.0, self.clock.wall_delay(sends[k][0] - self.flight_time())))
+                    await asyncio.sleep(max(0.0, clock.wall_delay(sends[k][0] - self.flight_time())))
         finally:
             transport.close()
             self._transport = None
@@ -184,6 +194,7 @@ class FakeFlightController:
     # -- what the daemon sends ------------------------------------------------------------------
 
     def received(self, data: bytes) -> None:
+        assert self.clock is not None
         t = self.clock()
         if self._silent(t - self._start_unix):
             return
@@ -211,12 +222,14 @@ class FakeFlightController:
                 self.message_intervals[int(msg.param1)] = float(msg.param2)
             self._send(mavlink2.MAVLink_command_ack_message(msg.command, mavlink2.MAV_RESULT_ACCEPTED, 0, 0,
                                                             msg.get_srcSystem(), msg.get_srcComponent()))
+            if (msg.command == mavlink2.MAV_CMD_REQUEST_MESSAGE and int(msg.param1) ==
+                    mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN and self.origin is not None):
+                self._send_origin(t)  # ArduPilot sends nothing while it has no origin
         elif name == "SET_GPS_GLOBAL_ORIGIN":
             log.origins.append(Received(t, msg))
-            if self.origin is None:  # ArduPilot takes it only while no origin is set
+            if self.origin is None:  # ArduPilot takes it only while no origin is set, and then says so
                 self.origin = (msg.latitude, msg.longitude, msg.altitude)
-                self._send(mavlink2.MAVLink_gps_global_origin_message(msg.latitude, msg.longitude, msg.altitude,
-                                                                      round(t * 1e6)))
+                self._send_origin(t)
         elif name == "VISION_POSITION_ESTIMATE":
             if self._last_vision_t is not None and msg.usec * 1e-6 - self._last_vision_t < MIN_VISION_INTERVAL_S:
                 log.too_close += 1
@@ -226,3 +239,11 @@ class FakeFlightController:
             log.speed.append(Received(t, msg))
         elif name == "STATUSTEXT":
             log.statustext.append(Received(t, msg))
+
+    def _send_origin(self, t: float) -> None:
+        """GPS_GLOBAL_ORIGIN with the origin this boot took (unless a lost reply is simulated)."""
+        assert self.origin is not None
+        if self.drop_origin_replies > 0:
+            self.drop_origin_replies -= 1
+            return
+        self._send(mavlink2.MAVLink_gps_global_origin_message(*self.origin, round(t * 1e6)))

@@ -69,13 +69,14 @@ class Harness:
     of ``scenario`` and ``seed`` (saves simulating it again); ``wall_clock``: the flight starts at the
     computer's UNIX time when :meth:`run` starts (for a daemon in another process, on ``time.time()``;
     use ``speedup`` 1); ``wall_t0``: the UNIX wall time at which the flight starts (the harness clock
-    counts on ``time.time()``, to be shared with a daemon in another process)."""
+    counts on ``time.time()``, to be shared with a daemon in another process); ``drop_origin_replies``: the
+    fake FC loses its first so many GPS_GLOBAL_ORIGIN replies."""
 
     def __init__(self, scenario: Scenario | str, seed: int, workdir: Path, *, speedup: float = 4.0,
                  duration_s: float | None = None, faults: HarnessFaults | None = None,
                  signing_key: bytes | None = None, flow: bool = True, port: int | None = None,
                  flow_calibration: tuple[float, float] | None = None, flight: Flight | None = None,
-                 wall_clock: bool = False, wall_t0: float | None = None) -> None:
+                 wall_clock: bool = False, wall_t0: float | None = None, drop_origin_replies: int = 0) -> None:
         self.scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
         self.seed = seed
         self.workdir = workdir
@@ -86,6 +87,7 @@ class Harness:
         self.flow_calibration = flow_calibration
         self.wall_clock = wall_clock
         self.wall_t0 = wall_t0
+        self.drop_origin_replies = drop_origin_replies
         self.port = free_udp_port() if port is None else port
         self.flight: Flight = simulate_flight(self.scenario, seed) if flight is None else flight
         end = float(self.flight.truth.t[-1])
@@ -121,6 +123,12 @@ class Harness:
         """Run the fakes over the flight, and ``daemon`` in-process with ``cfg`` (default :meth:`config`)."""
         self.workdir.mkdir(parents=True, exist_ok=True)
         cfg = cfg or self.config()
+        # The FC's stream is packed before the flight clock starts (it would otherwise start with a burst).
+        fc = FakeFlightController(self.flight, self.port, t_end_s=self.duration_s, signing_key=self.signing_key,
+                                  link_loss=self.faults.fc_link_loss, drop_origin_replies=self.drop_origin_replies)
+        self.fc, self.fc_log = fc, fc.log
+        rng = np.random.default_rng(np.random.SeedSequence(self.seed).spawn(4)[3])
+        reads = marvelmind_stream(self.scenario, self.flight.sensors, rng, RecordStats())
         if self.wall_clock:
             timing = self.scenario.timing.model_copy(update={"start_unix_s": time.time()})
             self.scenario = self.scenario.model_copy(update={"timing": timing})
@@ -128,11 +136,6 @@ class Harness:
         self.clock = ScaledClock(self.start_unix_s, self.speedup, self.wall_t0)
         previous = clock.install(self.clock)
         flight = self.flight
-        rng = np.random.default_rng(np.random.SeedSequence(self.seed).spawn(4)[3])
-        reads = marvelmind_stream(self.scenario, flight.sensors, rng, RecordStats())
-        fc = FakeFlightController(flight, self.clock, self.port, t_end_s=self.duration_s,
-                                  signing_key=self.signing_key, link_loss=self.faults.fc_link_loss)
-        self.fc, self.fc_log = fc, fc.log
         self.hedgehog = FakeHedgehog(reads, self.clock, self.start_unix_s, self.hedgehog_path,
                                      unplugged=self.faults.marvelmind_unplugged, t_end_s=self.duration_s)
         self.bus = FakeSfm3000Bus(flight.sensors.flow_t, flight.sensors.flow_raw, self.clock, self.start_unix_s,
@@ -146,7 +149,7 @@ class Harness:
                     running = group.create_task(_awaited(daemon(cfg, self.bus.open, stop)), name="daemon")
                     await asyncio.sleep(0.05)  # the daemon's socket is up before the FC speaks
                 hedgehog = group.create_task(self.hedgehog.run(), name="hedgehog")
-                await fc.run()
+                await fc.run(self.clock)
                 stop.set()
                 if running is not None:
                     await running  # stopped before its devices vanish

@@ -51,7 +51,9 @@ def test_fc_reboot_origin_and_rates_are_sent_again(faulty) -> None:
     after = REBOOT.at_s + REBOOT.gap_s
     assert any(r.t - h.start_unix_s >= after for r in log.origins)  # the origin again, for the new boot
     assert h.fc is not None and h.fc.origin is not None  # the rebooted FC has its origin again
-    assert daemon.stats.origin_confirmed >= 1
+    # ours, confirmed on each boot (a loaded machine can stall the sped-up harness into one more detected reboot)
+    assert daemon.stats.origin_confirmed == daemon.link.health.counters["fc_reboots"] + 1 >= 2
+    assert daemon.stats.origin_mismatch == 0
     intervals = [r for r in log.commands if r.msg.command == 511 and r.t - h.start_unix_s >= after]
     assert {int(r.msg.param1) for r in intervals} >= {27, 29, 30}
 
