@@ -109,9 +109,9 @@ class DaemonStats:
     send_errors: int = 0
     origin_sent: int = 0
     origin_confirmed: int = 0
-    """FC boots whose origin was seen to be ours (one per boot)."""
+    """Times the FC reported our origin: once per FC boot and per link (re)connection."""
     origin_mismatch: int = 0
-    """FC boots that reported an origin other than ours."""
+    """Times the FC reported an origin other than ours."""
     statustexts: int = 0
     notices: Counter[str] = field(default_factory=Counter)
     latencies_s: np.ndarray = field(default_factory=lambda: np.zeros(LATENCY_SAMPLES))
@@ -166,7 +166,7 @@ class Daemon:
         self.link = AutopilotLink(
             cfg.mavlink.url, cfg.mavlink.baud, cfg.mavlink.system_id, cfg.mavlink.component_id,
             self._on_fc_message, key, rates_hz=requested_rates(cfg), on_sent=self._on_sent,
-            on_fc_reboot=self._on_fc_reboot,
+            on_fc_reboot=self._on_fc_reboot, on_link_up=self._on_link_up,
         )
         self.marvelmind = MarvelmindSession(cfg.marvelmind.port, cfg.marvelmind.baud, self._on_marvelmind_bytes,
                                             _ignore, cfg.marvelmind.latency_ms * 1e-3, decode=False,
@@ -265,11 +265,18 @@ class Daemon:
         self._record_tunnel(t, PAYLOAD_SFM3000, raw3)
         self.pipeline.feed_device(t, PAYLOAD_SFM3000, raw3)
 
-    def _on_fc_reboot(self, reason: str) -> None:
+    def _on_link_up(self) -> None:
+        """A (new) connection found the FC: it may have rebooted meanwhile, so ask for its origin again."""
+        self._forget_origin()
+
+    def _forget_origin(self) -> None:
         self._origin_confirmed = False
         self._origin_ours = False
         self._home_sent = False
         self._next_origin = 0.0
+
+    def _on_fc_reboot(self, reason: str) -> None:
+        self._forget_origin()
         self._notify(Notice(4, "QL: FC rebooted, resending origin", "flight controller reboot", {"reason": reason}))
 
     # -- pipeline outputs -------------------------------------------------------------------

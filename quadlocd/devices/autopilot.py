@@ -33,10 +33,19 @@ one replay uses), fed with every TIMESYNC round trip and every FC-timestamped ar
 The FC is the component ``fc_component_id`` (1, the autopilot) of system ``system_id``: we
 use the vehicle's system id as our own (protocols.md section 4.6).
 
-Link loss: a read or write error closes the connection and reopens it with the backoff of
-:mod:`quadlocd.devices.reconnect`; so does, on a serial link, no FC heartbeat for 3 s. On a
-network link (UDP, TCP) the socket stays; :attr:`AutopilotLink.fc_alive` turns False and a
-warning is logged.
+Link loss: every kind of link detects its own end and is reopened with the backoff of
+:mod:`quadlocd.devices.reconnect` (0.2 s doubling to 5 s; one warning when it is lost, then a
+summary a minute while it stays down):
+
+- TCP (``tcp:`` client, ``tcpin:`` server; :mod:`quadlocd.devices.mavlink_tcp`): EOF, a reset,
+  or a peer that reads nothing end the connection (pymavlink's own TCP classes never did);
+- serial: a read or write error (EIO/ENODEV: the device vanished), or no FC heartbeat for 3 s,
+  end it; the path is reopened when it exists again (a udev symlink coming back);
+- UDP: the bound socket stays; after 3 s without an FC heartbeat :attr:`AutopilotLink.fc_alive`
+  turns False, and heartbeats resuming count as a reboot.
+
+The first FC heartbeat on each connection requests the rates and calls ``on_link_up()``; a
+detected reboot calls ``on_fc_reboot(reason)`` (the owner sends the origin again in both cases).
 
 Signing (protocols.md section 4.7): with a 32-byte key everything we send is signed and
 every incoming message that is not correctly signed is refused (counted, never passed on),
@@ -60,6 +69,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from quadlocd.core.errors import DeviceGoneError
 from quadlocd.core.timebase import ClockQuality, FcClock
+from quadlocd.devices import mavlink_tcp
 from quadlocd.devices.reconnect import Backoff, Health, Reconnect
 from quadlocd.io import clock
 from quadlocd.protocols.mavlink import (
@@ -95,6 +105,9 @@ TIMESYNC_PENDING_S: Final = 5.0
 """TIMESYNC requests unanswered for this long are forgotten, s."""
 SIGNING_KEY_LEN: Final = 32
 """MAVLink 2 signing key length, bytes."""
+RETRY_MAX_S: Final = 2.0
+"""Longest wait between attempts to reopen the FC link, s: a peer that is back (SITL listening again, the USB
+device re-enumerated) is found within this (the devices' default ceiling is 5 s)."""
 UDP_RCVBUF_BYTES: Final = 2 * 1024 * 1024
 """Receive buffer asked for on a UDP link, bytes: the default (~208 KiB, about 200 small datagrams on Linux,
 which charges each one ~1 KiB) overflows after about a second of the FC's stream while the event loop is
@@ -206,6 +219,7 @@ class AutopilotLink:
         rates_hz: Mapping[int, float] = DEFAULT_RATES_HZ,
         on_sent: Callable[[float, bytes], None] | None = None,
         on_fc_reboot: Callable[[str], None] | None = None,
+        on_link_up: Callable[[], None] | None = None,
         fc_component_id: int = mavlink2.MAV_COMP_ID_AUTOPILOT1,
         heartbeat_hz: float = 1.0,
         timesync_hz: float = 1.0,
@@ -233,8 +247,10 @@ class AutopilotLink:
         self._on_message = on_message
         self._on_sent = on_sent
         self._on_fc_reboot = on_fc_reboot
+        self._on_link_up = on_link_up
         self._network = url.startswith(_NETWORK_SCHEMES)
-        self._reconnect = Reconnect(f"mavlink {url}", backoff)
+        self._listener = mavlink_tcp.Listener(url.removeprefix("tcpin:")) if url.startswith("tcpin:") else None
+        self._reconnect = Reconnect(f"mavlink {url}", backoff if backoff is not None else Backoff(max_s=RETRY_MAX_S))
         self._counters = self._reconnect.health.counters
         for key in ("messages", "bad_data", "signature_rejects", "sent", "fc_heartbeats", "fc_reboots",
                     "timesync_samples", "command_retries"):
@@ -308,9 +324,13 @@ class AutopilotLink:
                 mav.total_packets_sent += 1
                 mav.total_bytes_sent += len(packet)
                 packets.append(packet)
-            conn.write(packets[0] if len(packets) == 1 else b"".join(packets))
-        if conn.portdead:  # pymavlink's serial write swallows the error and flags the port
-            error = DeviceGoneError(f"{self.url}: write failed")
+            try:
+                conn.write(packets[0] if len(packets) == 1 else b"".join(packets))
+                failed = None if not conn.portdead else "write failed"  # pymavlink's serial write flags the port
+            except OSError as e:  # our TCP connection's end
+                failed = str(e)
+        if failed is not None:
+            error = DeviceGoneError(f"{self.url}: {failed}")
             self._lose(error)
             raise error
         self._counters["sent"] += len(packets)
@@ -322,17 +342,28 @@ class AutopilotLink:
 
     async def run(self) -> None:
         """Keep the link up until cancelled; raises only CancelledError."""
-        await self._reconnect.supervise(lambda: asyncio.to_thread(self._open), self._serve, None,
-                                        # pymavlink's open raises OSError, SerialException, ValueError, ...
-                                        (DeviceGoneError, OSError, ValueError), "mavlink", url=self.url)
+        try:
+            await self._reconnect.supervise(lambda: asyncio.to_thread(self._open), self._serve, None,
+                                            # pymavlink's open raises OSError, SerialException, ValueError, ...
+                                            (DeviceGoneError, OSError, ValueError), "mavlink", url=self.url)
+        finally:
+            if self._listener is not None:
+                self._listener.close()
 
     # -- connection -----------------------------------------------------------------------------
 
+    def _connection(self) -> Any:
+        """A new connection of the url's kind (blocking): ours for TCP, pymavlink's for serial and UDP."""
+        ids = self.system_id, self.component_id
+        if self.url.startswith("tcp:"):
+            return mavlink_tcp.connect(self.url.removeprefix("tcp:"), *ids)
+        if self._listener is not None:
+            return self._listener.accept(*ids)
+        return mavutil.mavlink_connection(self.url, baud=self.baud, source_system=ids[0], source_component=ids[1])
+
     def _open(self) -> Any:
-        """Open the pymavlink connection (blocking), MAVLink 2 codec and signing installed."""
-        conn = mavutil.mavlink_connection(
-            self.url, baud=self.baud, source_system=self.system_id, source_component=self.component_id
-        )
+        """Open the connection (blocking), MAVLink 2 codec and signing installed."""
+        conn = self._connection()
         mav = new_mav(self.system_id, self.component_id)
         mav.file = conn
         conn.mav = mav
@@ -498,6 +529,8 @@ class AutopilotLink:
             self._fc_rebooted(f"heartbeat gap of {t_monotonic - last:.1f} s")
         elif not self._rates_requested:
             self._request_rates()
+            if self._on_link_up is not None:
+                self._on_link_up()
 
     def _fc_rebooted(self, reason: str) -> None:
         """The FC (probably) rebooted: fresh clock, rates again, tell the owner."""

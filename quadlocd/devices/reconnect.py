@@ -15,6 +15,11 @@ failure is ``min(MAX_DELAY_S, INITIAL_DELAY_S * BACKOFF_FACTOR**(k-1))`` times a
 in ``[1 - JITTER, 1 + JITTER]``, so 0.2, 0.4, 0.8, 1.6, 3.2, 5, 5, ... s. The streak of
 failures ends (the next delay is the initial one again) when a connection delivers data,
 not merely when it opens, so a device that opens and fails at once does not retry at 5 Hz.
+
+Logging: a lost device or a failed first open is one warning; the retries after it are debug
+lines, with one ``device still unavailable`` summary (attempts, seconds down, last error) every
+:data:`SUMMARY_S`; ``device connected`` says how long it was down. A link down for hours writes
+a line a minute.
 """
 
 from __future__ import annotations
@@ -37,6 +42,8 @@ MAX_DELAY_S: Final = 5.0
 """Longest delay between attempts, seconds (before jitter)."""
 JITTER: Final = 0.1
 """Relative jitter of each delay (+-10 %): sessions that failed together do not retry in lockstep."""
+SUMMARY_S: Final = 60.0
+"""While a device stays unavailable: one warning when it goes, then one summary line this often, s."""
 
 _log = structlog.get_logger(__name__)
 L = TypeVar("L")
@@ -118,7 +125,9 @@ class Backoff:
     def next_delay(self) -> float:
         """Count one more failure and return the delay (s) to wait before the next attempt."""
         self.failures += 1
-        base = min(self.max_s, self.initial_s * self.factor ** (self.failures - 1))
+        # (the exponent capped: 2.0 ** 1024 overflows, which after ~1000 failures, 85 min of a device
+        # unplugged, ended the session with an OverflowError)
+        base = min(self.max_s, self.initial_s * self.factor ** min(self.failures - 1, 64))
         return base * (1.0 + self._rng.uniform(-self.jitter, self.jitter))
 
     def reset(self) -> None:
@@ -139,6 +148,9 @@ class Reconnect:
         self.backoff = backoff if backoff is not None else Backoff()
         self._fresh = False  # connected, but no data yet on this connection
         self._log = _log.bind(device=name)
+        self._down_since: float | None = None  # monotonic s of the first failure since the last connection
+        self._attempts = 0
+        self._next_summary = 0.0
 
     def _go(self, state: LinkState) -> None:
         health = self.health
@@ -160,7 +172,12 @@ class Reconnect:
         if health.connects > 1:
             health.reconnects += 1
         self._fresh = True
-        self._log.info("device connected", connects=health.connects)
+        if self._down_since is None:
+            self._log.info("device connected", connects=health.connects)
+        else:
+            self._log.info("device connected", connects=health.connects, attempts=self._attempts,
+                           down_s=round(time.monotonic() - self._down_since, 1))
+            self._down_since = None
 
     def data(self, t: float, t_monotonic: float) -> None:
         """Data arrived at UNIX time ``t`` / monotonic ``t_monotonic`` (s)."""
@@ -181,10 +198,18 @@ class Reconnect:
         health.last_error = str(error)
         delay = self.backoff.next_delay()
         health.retry_delay_s = delay
+        now = time.monotonic()
+        if self._down_since is None:
+            self._down_since, self._attempts, self._next_summary = now, 0, now + SUMMARY_S
+        self._attempts += 1
         if was_connected:
             self._log.warning("device lost", error=health.last_error, retry_in_s=round(delay, 3))
         elif self.backoff.failures == 1:
             self._log.warning("cannot open device", error=health.last_error, retry_in_s=round(delay, 3))
+        elif now >= self._next_summary:
+            self._next_summary = now + SUMMARY_S
+            self._log.warning("device still unavailable", attempts=self._attempts,
+                              down_s=round(now - self._down_since, 1), error=health.last_error)
         else:
             self._log.debug("cannot open device", error=health.last_error, retry_in_s=round(delay, 3))
         return delay

@@ -7,7 +7,9 @@ on its own boot clock (offset, drift, the scenario's reboots, during which it is
 the daemon's ``udpin`` port. Like ArduPilot it answers TIMESYNC requests with its boot clock,
 acknowledges COMMAND_LONG (SET_MESSAGE_INTERVAL, DO_SET_HOME), takes SET_GPS_GLOBAL_ORIGIN
 once per boot and confirms it with GPS_GLOBAL_ORIGIN, forgets both on a reboot, and with a
-signing key signs what it sends and drops every unsigned or wrongly signed packet.
+signing key signs what it sends and drops every unsigned or wrongly signed packet. With ``tcp`` it
+serves TCP on 127.0.0.1 instead, as ArduCopter SITL does: it closes the connection and stops
+listening when it reboots, and listens again on the same port when booted.
 
 What the daemon sends is kept for checks (:attr:`FakeFlightController.vision`,
 ``speed``, ``statustext``, ``commands``, ``origins``) with the harness time of arrival; the
@@ -88,12 +90,14 @@ class FakeFlightController:
 
     def __init__(self, flight: Flight, daemon_port: int, *, t_end_s: float | None = None,
                  signing_key: bytes | None = None, link_loss: list[tuple[float, float]] | None = None,
-                 drop_origin_replies: int = 0) -> None:
+                 drop_origin_replies: int = 0, tcp: bool = False) -> None:
         self.flight = flight
         self.clock: ScaledClock | None = None
         self.daemon_port = daemon_port
         self.drop_origin_replies = drop_origin_replies
         """GPS_GLOBAL_ORIGIN replies to leave unsent (a datagram lost on the way), the first ones."""
+        self.tcp = tcp
+        """Serve TCP on 127.0.0.1:``daemon_port`` (as ArduCopter SITL does) instead of sending UDP to it."""
         self.t_end_s = float(flight.truth.t[-1]) if t_end_s is None else t_end_s
         self.link_loss = link_loss or []
         self.log = FcLog()
@@ -113,7 +117,9 @@ class FakeFlightController:
                 m.signing.link_id = link_id
                 m.signing.timestamp = int((time.time() - 1420070400) * 1e5)  # 10 µs units since 2015 (wall clock)
                 m.signing.sign_outgoing = m is not self._rx
-        self._transport: asyncio.DatagramTransport | None = None
+        self._transport: asyncio.BaseTransport | None = None
+        self._server: asyncio.Server | None = None
+        self._reader_task: asyncio.Task[None] | None = None
         self._last_vision_t: float | None = None
         # The whole stream packed now, before the flight clock runs: packing takes a while (~30 µs a message),
         # and a stream that started after it would go out as one burst of everything due meanwhile, seconds
@@ -149,20 +155,30 @@ class FakeFlightController:
         self.clock = clock
         self._start_unix = clock.start_unix_s
         loop = asyncio.get_running_loop()
-        transport, _ = await loop.create_datagram_endpoint(
-            lambda: _Protocol(self), local_addr=("127.0.0.1", 0), remote_addr=("127.0.0.1", self.daemon_port))
-        self._transport = transport
+        if self.tcp:
+            await self._listen()
+        else:
+            self._transport, _ = await loop.create_datagram_endpoint(
+                lambda: _Protocol(self), local_addr=("127.0.0.1", 0), remote_addr=("127.0.0.1", self.daemon_port))
         sends, packets, names = self._sends, self._packets, self._names
         next_reboot = 0
+        back_at: float | None = None  # flight time a TCP FC listens again after its reboot
         k = 0
         try:
             while k < len(sends):
                 now = self.flight_time()
                 while next_reboot < len(self._reboots) and now >= self._reboots[next_reboot]:
+                    reboot = self.flight.scenario.faults.fc_reboots[next_reboot]
                     next_reboot += 1
                     self.origin = None
                     self.message_intervals.clear()
                     self.log.reboots += 1
+                    if self.tcp:  # SITL closes its sockets, and listens again once booted
+                        self._close_tcp()
+                        back_at = reboot.at_s + reboot.gap_s
+                if back_at is not None and now >= back_at:
+                    back_at = None
+                    await self._listen()
                 while k < len(sends) and sends[k][0] <= now:
                     if not self._silent(sends[k][0]):
                         self.log.sent[names[k]] += 1
@@ -171,8 +187,39 @@ class FakeFlightController:
                 if k < len(sends):
                     await asyncio.sleep(max(0.0, clock.wall_delay(sends[k][0] - self.flight_time())))
         finally:
-            transport.close()
+            self._close_tcp()
+            if self._transport is not None:
+                self._transport.close()
+                self._transport = None
+
+    async def _listen(self) -> None:
+        """Serve the daemon's TCP connection on 127.0.0.1:``daemon_port`` (one client, as SITL's SERIALn)."""
+        def connected(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+            if self._transport is not None:  # one client at a time
+                writer.close()
+                return
+            self._transport = writer.transport
+            self._reader_task = asyncio.get_running_loop().create_task(self._read_tcp(reader, writer.transport))
+
+        self._server = await asyncio.start_server(connected, "127.0.0.1", self.daemon_port, reuse_address=True)
+
+    async def _read_tcp(self, reader: asyncio.StreamReader, transport: asyncio.BaseTransport) -> None:
+        while data := await reader.read(65536):
+            self.received(data)
+        if self._transport is transport:
             self._transport = None
+
+    def _close_tcp(self) -> None:
+        """Close the TCP connection and stop listening (a reboot, or the end)."""
+        if self._server is not None:
+            self._server.close()
+            self._server = None
+        if self.tcp and self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        if self._reader_task is not None:
+            self._reader_task.cancel()
+            self._reader_task = None
 
     def _pack(self, msg: Any, mav: Any = None) -> bytes:
         mav = self._mav if mav is None else mav
@@ -182,9 +229,11 @@ class FakeFlightController:
 
     def _sendto(self, packet: bytes) -> None:
         transport = self._transport
-        if transport is not None:
+        if isinstance(transport, asyncio.DatagramTransport):
             with contextlib.suppress(OSError):  # the daemon's port may be closed (restart): UDP drops it
                 transport.sendto(packet)
+        elif isinstance(transport, asyncio.WriteTransport) and not transport.is_closing():
+            transport.write(packet)
 
     def _send(self, msg: Any) -> None:
         """A reply, packed now by the reply packer."""

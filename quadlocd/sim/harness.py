@@ -58,7 +58,16 @@ class HarnessFaults:
 
 def free_udp_port() -> int:
     """A UDP port on 127.0.0.1 that is free right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+    return _free_port(socket.SOCK_DGRAM)
+
+
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    return _free_port(socket.SOCK_STREAM)
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         port: int = s.getsockname()[1]
         return port
@@ -70,13 +79,15 @@ class Harness:
     computer's UNIX time when :meth:`run` starts (for a daemon in another process, on ``time.time()``;
     use ``speedup`` 1); ``wall_t0``: the UNIX wall time at which the flight starts (the harness clock
     counts on ``time.time()``, to be shared with a daemon in another process); ``drop_origin_replies``: the
-    fake FC loses its first so many GPS_GLOBAL_ORIGIN replies."""
+    fake FC loses its first so many GPS_GLOBAL_ORIGIN replies; ``fc_tcp``: the fake FC serves TCP (as SITL does),
+    the daemon connects to it."""
 
     def __init__(self, scenario: Scenario | str, seed: int, workdir: Path, *, speedup: float = 4.0,
                  duration_s: float | None = None, faults: HarnessFaults | None = None,
                  signing_key: bytes | None = None, flow: bool = True, port: int | None = None,
                  flow_calibration: tuple[float, float] | None = None, flight: Flight | None = None,
-                 wall_clock: bool = False, wall_t0: float | None = None, drop_origin_replies: int = 0) -> None:
+                 wall_clock: bool = False, wall_t0: float | None = None, drop_origin_replies: int = 0,
+                 fc_tcp: bool = False) -> None:
         self.scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
         self.seed = seed
         self.workdir = workdir
@@ -88,7 +99,8 @@ class Harness:
         self.wall_clock = wall_clock
         self.wall_t0 = wall_t0
         self.drop_origin_replies = drop_origin_replies
-        self.port = free_udp_port() if port is None else port
+        self.fc_tcp = fc_tcp
+        self.port = (free_tcp_port() if fc_tcp else free_udp_port()) if port is None else port
         self.flight: Flight = simulate_flight(self.scenario, seed) if flight is None else flight
         end = float(self.flight.truth.t[-1])
         self.duration_s = end if duration_s is None else min(duration_s, end)
@@ -106,7 +118,7 @@ class Harness:
     def config(self) -> Config:
         """The daemon config for this harness: the simulated installation on loopback endpoints."""
         data = installation_config(self.scenario).model_dump()
-        data["mavlink"]["url"] = f"udpin:127.0.0.1:{self.port}"
+        data["mavlink"]["url"] = f"tcp:127.0.0.1:{self.port}" if self.fc_tcp else f"udpin:127.0.0.1:{self.port}"
         data["marvelmind"]["port"] = str(self.hedgehog_path)
         data["flow"]["enabled"] = self.flow
         if self.flow_calibration is not None:
@@ -125,7 +137,8 @@ class Harness:
         cfg = cfg or self.config()
         # The FC's stream is packed before the flight clock starts (it would otherwise start with a burst).
         fc = FakeFlightController(self.flight, self.port, t_end_s=self.duration_s, signing_key=self.signing_key,
-                                  link_loss=self.faults.fc_link_loss, drop_origin_replies=self.drop_origin_replies)
+                                  link_loss=self.faults.fc_link_loss, drop_origin_replies=self.drop_origin_replies,
+                                  tcp=self.fc_tcp)
         self.fc, self.fc_log = fc, fc.log
         rng = np.random.default_rng(np.random.SeedSequence(self.seed).spawn(4)[3])
         reads = marvelmind_stream(self.scenario, self.flight.sensors, rng, RecordStats())
