@@ -39,6 +39,7 @@ import argparse
 import asyncio
 import bisect
 import contextlib
+import json
 import math
 import os
 import signal
@@ -48,15 +49,17 @@ import tty
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, ClassVar, Final, Literal, TextIO
 
 import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from sitl_figures import Sample, error_stats, fc_phase_stats, safety_figures, write_samples
+from sitl_flow import SITL_FLOW_MODEL, FaultKind, FlowTruth, LiveSfm3000Bus, flow_config, wind_ned
 
 from quadlocd.config import Config, config_from_dict, dump_toml
 from quadlocd.core.errors import QuadlocdError
-from quadlocd.core.frames import dcm_from_euler, map_rotation, ned_to_map
+from quadlocd.core.frames import dcm_from_euler, map_rotation, ned_to_map, quat_from_euler
 from quadlocd.core.outputs import NavSolution
 from quadlocd.daemon import Daemon
 from quadlocd.io.sdnotify import Notifier
@@ -102,6 +105,8 @@ SCRIPT_SYSTEM_ID: Final = 255
 SCRIPT_COMPONENT_ID: Final = 190
 """The script is a ground station (MAV_COMP_ID_MISSIONPLANNER)."""
 AUTOPILOT_COMPONENT_ID: Final = 1
+FORCE_DISARM_MAGIC: Final = 21196.0
+"""MAV_CMD_COMPONENT_ARM_DISARM param2 that disarms even in flight (ArduPilot)."""
 LOOPBACK_HOSTS: Final = ("127.0.0.1", "localhost")
 
 
@@ -237,19 +242,24 @@ def mag_site(samples: Sequence[tuple[Sequence[float] | Vec, float, float, float]
 
 
 def daemon_config_dict(*, home: Home, room: Room, hedgehog: Path, recordings: Path, mavlink_url: str,
-                       mag: MagSite) -> dict[str, dict[str, Any]]:
-    """The daemon's config for SITL, as TOML tables (only the keys that differ from the defaults)."""
+                       mag: MagSite, flow: dict[str, Any] | None = None, speed_estimate: bool = True
+                       ) -> dict[str, dict[str, Any]]:
+    """The daemon's config for SITL, as TOML tables (only the keys that differ from the defaults).
+
+    ``flow``: the ``[flow]`` table of a simulated SFM3000 (:func:`sitl_flow.flow_config`); None: no
+    sensor. ``speed_estimate`` False: VISION_POSITION_ESTIMATE only (``--ekf-sources position-only``).
+    """
     return {
         "origin": {"lat_deg": home.lat_deg, "lon_deg": home.lon_deg, "alt_m": home.alt_m},
         "mavlink": {"url": mavlink_url, "system_id": DAEMON_SYSTEM_ID, "component_id": 197},
         "marvelmind": {"enabled": True, "port": str(hedgehog), "map_yaw_deg": room.map_yaw_deg,
                        "map_origin_ned_m": list(room.map_origin_ned_m),
                        "antenna_body_m": list(room.antenna_body_m), "latency_ms": MARVELMIND_LATENCY_S * 1e3},
-        "flow": {"enabled": False},  # SITL has no I2C bus with an SFM3000 on it
+        "flow": flow if flow is not None else {"enabled": False},
         "mag": {"declination_deg": round(mag.declination_deg, 3), "field_ut": round(mag.field_ut, 3),
                 "inclination_deg": round(mag.inclination_deg, 3)},
         "recording": {"enabled": True, "directory": str(recordings)},
-        "output": {"vision_rate_hz": 30.0},
+        "output": {"vision_rate_hz": 30.0, "speed_estimate": speed_estimate},
     }
 
 
@@ -345,6 +355,45 @@ def judge(corners: Sequence[Corner], square: ErrorStats, tolerance_m: float, lan
     return problems
 
 
+REBOOT_RECOVERY_LIMIT_S: Final = 30.0
+"""``--reboot-first``: EKF3 must be back on external navigation within this after the reboot, s."""
+
+
+def safety_problems(figures: dict[str, Any], reboot_recovery_s: float | None) -> list[str]:
+    """The safety failures among :func:`sitl_figures.safety_figures` (EKF3 claiming an absolute
+    position while more than 3 m off) and the reboot's recovery time (s; None: no reboot,
+    inf: never recovered)."""
+    problems = []
+    if figures["confident_while_wrong"]:
+        problems.append("EKF3 claimed an absolute horizontal position while more than 3 m from the truth")
+    if reboot_recovery_s is not None and not reboot_recovery_s <= REBOOT_RECOVERY_LIMIT_S:
+        problems.append(f"back on external navigation {reboot_recovery_s:.1f} s after the reboot "
+                        f"(> {REBOOT_RECOVERY_LIMIT_S:g} s)")
+    return problems
+
+
+@dataclass
+class Outage:
+    """``--outage-leg N --outage-s S``: the hedgehog is silent for ``duration_s`` from 1 s into leg ``leg``."""
+
+    leg: int
+    duration_s: float
+    start: float | None = None
+    """``time.monotonic()`` at which it starts, once leg ``leg`` has begun."""
+
+    LEAD_S: ClassVar[float] = 1.0
+    """Delay from the start of the leg to the start of the outage, s."""
+
+    def begin_leg(self, leg: int, now: float) -> None:
+        """Leg ``leg`` starts at ``now`` (monotonic s): schedules the outage if it is this one."""
+        if leg == self.leg and self.start is None:
+            self.start = now + self.LEAD_S
+
+    def active(self, now: float) -> bool:
+        """Whether the hedgehog is silent at ``now`` (monotonic s)."""
+        return self.start is not None and self.start <= now < self.start + self.duration_s
+
+
 # --- runtime: the link to SITL, the truth, the fake hedgehog ---------------------------------------
 
 
@@ -354,6 +403,14 @@ class TruthSample:
     """Arrival time at the script (UNIX s): taken as the measurement instant."""
     ned: Vec
     euler: tuple[float, float, float]
+    vel: Vec = field(default_factory=lambda: np.zeros(3))
+    """Velocity, NED m/s."""
+    f_b: Vec = field(default_factory=lambda: np.zeros(3))
+    """Specific force in FRD, m/s^2."""
+
+    def position_at(self, t: float) -> Vec:
+        """The position carried to ``t`` (UNIX s, shortly after :attr:`t`) with the velocity, NED m."""
+        return self.ned + (t - self.t) * self.vel
 
 
 class TruthHistory:
@@ -404,7 +461,13 @@ class SitlLink:
         """(arrival UNIX s, NED position, NED velocity) of the latest LOCAL_POSITION_NED."""
         self.on_local: Callable[[float, Vec, Vec], None] | None = None
         self.on_raw_imu: Callable[[float, MavMessage], None] | None = None
+        self.on_truth: Callable[[TruthSample], None] | None = None
         self.texts: list[str] = []
+        self.expecting_drop = False
+        """True while SITL is asked to reboot: the end of the connection is not a failure."""
+        self.dropped = asyncio.Event()
+        """Set when an expected end of the connection came."""
+        self._params: dict[str, asyncio.Future[float]] = {}
         self._simstate_e7: tuple[int, int] | None = None
         self._acks: dict[int, asyncio.Future[int]] = {}
         self._writer: asyncio.StreamWriter | None = None
@@ -412,8 +475,8 @@ class SitlLink:
         self.lost: asyncio.Future[None] | None = None
         self._tasks: list[asyncio.Task[None]] = []
 
-    async def connect(self, timeout_s: float) -> None:
-        """Connect (retrying while SITL starts) and wait for the autopilot's HEARTBEAT."""
+    async def connect(self, timeout_s: float, retry_s: float = 1.0) -> None:
+        """Connect (retrying every ``retry_s`` while SITL starts) and wait for the autopilot's HEARTBEAT."""
         deadline = time.monotonic() + timeout_s
         while True:
             try:
@@ -421,12 +484,13 @@ class SitlLink:
                 break
             except OSError as exc:
                 if time.monotonic() > deadline:
-                    raise QuadlocdError(f"cannot connect to SITL at {self.url}: {exc} (is sim_vehicle.py running?)"
+                    raise QuadlocdError(f"cannot connect to SITL at {self.url}: {exc} (is SITL running?)"
                                         ) from None
-                await asyncio.sleep(1.0)
+                await asyncio.sleep(retry_s)
         self.mav.file = _StreamFile(self._writer)
-        self.lost = asyncio.get_running_loop().create_future()
         loop = asyncio.get_running_loop()
+        if self.lost is None:
+            self.lost = loop.create_future()
         self._tasks = [loop.create_task(self._read_loop(), name="sitl-read"),
                        loop.create_task(self._heartbeats(), name="sitl-heartbeat")]
         while self.last_heartbeat == 0.0:
@@ -445,7 +509,9 @@ class SitlLink:
                 for msg in self.mav.parse_buffer(data) or []:
                     self._dispatch(t, msg)
         except Exception as exc:  # OSError, the end of the stream, or a bug in a handler: the run ends
-            if not self.lost.done():
+            if self.expecting_drop and isinstance(exc, OSError):  # ConnectionError is one
+                self.dropped.set()
+            elif not self.lost.done():
                 self.lost.set_exception(QuadlocdError(f"{self.url}: link lost: {exc!r}"))
 
     async def _heartbeats(self) -> None:
@@ -459,12 +525,26 @@ class SitlLink:
         self.mav.send(msg)
 
     def close(self) -> None:
-        for task in self._tasks:
-            task.cancel()
+        self._close_connection()
         if self.lost is not None and not self.lost.done():
             self.lost.cancel()
+
+    def _close_connection(self) -> None:
+        for task in self._tasks:
+            task.cancel()
         if self._writer is not None:
             self._writer.close()
+
+    async def reconnect_after_reboot(self, timeout_s: float) -> None:
+        """After SITL ended the connection for a reboot: forget what the old boot said, connect again."""
+        self._close_connection()
+        self.last_heartbeat = 0.0
+        self.ekf_flags = 0
+        self.origin = None
+        self.local = None
+        await self.connect(timeout_s, retry_s=0.1)
+        self.expecting_drop = False
+        self.dropped.clear()
 
     def _dispatch(self, t: float, msg: MavMessage) -> None:
         kind = msg.get_type()
@@ -489,7 +569,11 @@ class SitlLink:
                     return
                 lat_e7, lon_e7 = self._simstate_e7
             ned = geodetic_to_ned(lat_e7 * 1e-7, lon_e7 * 1e-7, msg.alt, self.home)
-            self.truth.add(TruthSample(t, ned, (msg.roll, msg.pitch, msg.yaw)))
+            sample = TruthSample(t, ned, (msg.roll, msg.pitch, msg.yaw), np.array([msg.vn, msg.ve, msg.vd]),
+                                 np.array([msg.xacc, msg.yacc, msg.zacc]))
+            self.truth.add(sample)
+            if self.on_truth is not None:
+                self.on_truth(sample)
         elif kind == "LOCAL_POSITION_NED":
             p = np.array([msg.x, msg.y, msg.z])
             v = np.array([msg.vx, msg.vy, msg.vz])
@@ -515,6 +599,10 @@ class SitlLink:
                 fut.set_result(msg.result)
         elif kind == "RAW_IMU" and self.on_raw_imu is not None:
             self.on_raw_imu(t, msg)
+        elif kind == "PARAM_VALUE":
+            fut_p = self._params.get(msg.param_id)
+            if fut_p is not None and not fut_p.done():
+                fut_p.set_result(msg.param_value)
 
     async def command(self, command: int, *params: float, timeout_s: float = 1.5, attempts: int = 3) -> int | None:
         """COMMAND_LONG to the autopilot; the COMMAND_ACK result, None without one."""
@@ -527,6 +615,19 @@ class SitlLink:
             with contextlib.suppress(TimeoutError):
                 return await asyncio.wait_for(fut, timeout_s)
         return None
+
+    async def set_param(self, name: str, value: float, timeout_s: float = 1.0, attempts: int = 2) -> bool:
+        """PARAM_SET; True when ArduPilot answers with PARAM_VALUE equal to ``value`` (float32). A
+        parameter the firmware lacks gets no answer: False."""
+        for _ in range(attempts):
+            fut: asyncio.Future[float] = asyncio.get_running_loop().create_future()
+            self._params[name] = fut
+            self.send(mavlink2.MAVLink_param_set_message(self.target_system, AUTOPILOT_COMPONENT_ID,
+                                                         name.encode("ascii"), value, mavlink2.MAV_PARAM_TYPE_REAL32))
+            with contextlib.suppress(TimeoutError):
+                got = await asyncio.wait_for(fut, timeout_s)
+                return bool(np.float32(got) == np.float32(value))
+        return False
 
     async def set_interval(self, msg_id: int, hz: float) -> int | None:
         """MAV_CMD_SET_MESSAGE_INTERVAL on this link (ArduPilot keeps intervals per channel); hz <= 0 stops it."""
@@ -592,14 +693,18 @@ class PtyHedgehog:
         self.bytes_dropped += len(data) - n
 
 
-async def hedgehog_task(link: SitlLink, pty: PtyHedgehog, room: Room, rng: np.random.Generator) -> None:
-    """~16 Hz: the latest truth sample becomes a burst written :data:`MARVELMIND_LATENCY_S` after it."""
+async def hedgehog_task(link: SitlLink, pty: PtyHedgehog, room: Room, rng: np.random.Generator,
+                        silent: Callable[[], bool]) -> None:
+    """~16 Hz: the latest truth sample becomes a burst written :data:`MARVELMIND_LATENCY_S` after it.
+    While ``silent()`` (an outage) nothing is written at all, beacon frames included."""
     loop = asyncio.get_running_loop()
     period = 1.0 / MARVELMIND_RATE_HZ
     next_beacons = 0.0
     last_used = 0.0
     while True:
         await asyncio.sleep(period)
+        if silent():
+            continue
         now = time.time()
         if now >= next_beacons:
             pty.write(beacon_frame(room))
@@ -610,7 +715,12 @@ async def hedgehog_task(link: SitlLink, pty: PtyHedgehog, room: Room, rng: np.ra
         last_used = s.t
         p_ant = antenna_ned(s.ned, *s.euler, room.antenna_body_m)
         burst = marvelmind_frames(p_ant, room, round(s.t * 1000.0), range_noise_m=RANGE_NOISE_M, rng=rng)
-        loop.call_later(max(s.t + MARVELMIND_LATENCY_S - time.time(), 0.0), pty.write, burst)
+        loop.call_later(max(s.t + MARVELMIND_LATENCY_S - time.time(), 0.0), _write_unless_silent, pty, burst, silent)
+
+
+def _write_unless_silent(pty: PtyHedgehog, data: bytes, silent: Callable[[], bool]) -> None:
+    if not silent():
+        pty.write(data)
 
 
 # --- the run -----------------------------------------------------------------------------------------
@@ -618,8 +728,14 @@ async def hedgehog_task(link: SitlLink, pty: PtyHedgehog, room: Room, rng: np.ra
 T0 = time.monotonic()
 
 
+class _Console:
+    """Where the script's lines go: stdout, or stderr when ``--json -`` takes stdout."""
+
+    stream: TextIO = sys.stdout
+
+
 def say(text: str) -> None:
-    print(f"[{time.monotonic() - T0:7.1f} s] {text}", flush=True)
+    print(f"[{time.monotonic() - T0:7.1f} s] {text}", file=_Console.stream, flush=True)
 
 
 def ekf_flag_names(flags: int) -> str:
@@ -642,13 +758,16 @@ async def until(condition: Callable[[], bool], timeout_s: float, poll_s: float =
 
 
 class Tracker:
-    """Compares each LOCAL_POSITION_NED (and the daemon's own solutions) with the truth, per phase."""
+    """Compares each LOCAL_POSITION_NED (and the daemon's own solutions) with the truth, per phase,
+    and keeps each LOCAL_POSITION_NED as a :class:`sitl_figures.Sample`."""
 
-    def __init__(self, link: SitlLink) -> None:
+    def __init__(self, link: SitlLink, silent: Callable[[], bool]) -> None:
         self.link = link
+        self.silent = silent
         self.phase = "ground"
         self.fc: dict[str, ErrorStats] = {}
         self.daemon: dict[str, ErrorStats] = {}
+        self.samples: list[Sample] = []
         self.daemon_mode = "starting"
         self._next_print = 0.0
         self._solutions = 0
@@ -658,11 +777,16 @@ class Tracker:
         s = self.link.truth.latest
         if s is None or t - s.t > 0.1 or self.phase == "ground":
             return
-        eh, ev = self.fc.setdefault(self.phase, ErrorStats()).add(p, s.ned)
+        truth = s.position_at(t)
+        eh, ev = self.fc.setdefault(self.phase, ErrorStats()).add(p, truth)
+        silent = self.silent()
+        self.samples.append(Sample(time.monotonic() - T0, float(p[0]), float(p[1]), float(p[2]), float(truth[0]),
+                                   float(truth[1]), float(truth[2]), self.link.ekf_flags, int(silent), self.phase))
         if t >= self._next_print:
             self._next_print = t + 1.0
-            say(f"{self.phase:9s} FC N {p[0]:6.2f} E {p[1]:6.2f} D {p[2]:6.2f} | truth N {s.ned[0]:6.2f} "
-                f"E {s.ned[1]:6.2f} D {s.ned[2]:6.2f} | error h {eh:.3f} v {ev:.3f} m | daemon {self.daemon_mode}")
+            say(f"{self.phase:9s} FC N {p[0]:6.2f} E {p[1]:6.2f} D {p[2]:6.2f} | truth N {truth[0]:6.2f} "
+                f"E {truth[1]:6.2f} D {truth[2]:6.2f} | error h {eh:.3f} v {ev:.3f} m | daemon {self.daemon_mode}"
+                + (" | beacons silent" if silent else ""))
 
     def on_solution(self, sol: NavSolution) -> None:
         self.daemon_mode = str(sol.mode)
@@ -672,6 +796,15 @@ class Tracker:
         truth = self.link.truth.position_at(sol.t)
         if truth is not None:
             self.daemon.setdefault(self.phase, ErrorStats()).add(sol.p_n, truth)
+
+
+EkfSources = Literal["full", "position-only"]
+POSITION_ONLY_PARAMS: Final = (("EK3_SRC1_POSXY", 6.0), ("EK3_SRC1_VELXY", 0.0), ("EK3_SRC1_VELZ", 0.0),
+                               ("EK3_SRC1_POSZ", 1.0), ("EK3_SRC1_YAW", 1.0), ("COMPASS_USE", 1.0))
+"""``--ekf-sources position-only``: EKF3 takes only the horizontal position from quadlocd, the
+height from the barometer and the yaw from the compass (fused again)."""
+WIND_FROM_DEG: Final = 0.0
+"""``--wind``: SITL's wind blows from this direction (SIM_WIND_DIR), degrees from north."""
 
 
 @dataclass
@@ -686,6 +819,33 @@ class Options:
     workdir: Path
     ready_timeout_s: float
     seed: int
+    speed_mps: float | None = None
+    """Horizontal waypoint speed, m/s; None: the parameter files' (sitl.parm: 1 m/s)."""
+    outage: Outage | None = None
+    ekf_sources: EkfSources = "full"
+    wind_mps: float | None = None
+    """SITL's steady wind, m/s, from :data:`WIND_FROM_DEG`; None: SITL's own (none)."""
+    flow_sim: bool = False
+    flow_fail: FaultKind | None = None
+    flow_fail_at_s: float = 0.0
+    """Seconds into the outage at which ``flow_fail`` starts."""
+    reboot_first: bool = False
+    samples: Path | None = None
+    json_out: Path | None = None
+    """The JSON summary's file; ``-``: stdout (the script's lines then go to stderr)."""
+
+
+@dataclass
+class FlightResult:
+    """What the flight got to, filled in as it goes (a failed run still has its part)."""
+
+    start_ne: tuple[float, float] | None = None
+    """Where the square starts (after the climb), NED m."""
+    planned: list[Vec3] = field(default_factory=list)
+    corners: list[Corner] = field(default_factory=list)
+    landed: bool = False
+    reboot_recovery_s: float | None = None
+    """``--reboot-first``: reboot command to EKF3 back on external navigation, s."""
 
 
 async def measure_mag_site(link: SitlLink, duration_s: float = 2.0) -> MagSite:
@@ -708,46 +868,90 @@ async def measure_mag_site(link: SitlLink, duration_s: float = 2.0) -> MagSite:
     return mag_site(samples)
 
 
-async def fly(link: SitlLink, opts: Options, tracker: Tracker) -> tuple[list[Corner], bool]:
-    """GUIDED, arm, take off, the square, land. Returns the corners and whether it landed and disarmed."""
+async def request_streams(link: SitlLink) -> None:
+    """The truth, LOCAL_POSITION_NED and EKF_STATUS_REPORT on this link (again after a reboot)."""
+    for msg_id, hz in ((mavlink2.MAVLINK_MSG_ID_SIM_STATE, 50.0), (mavlink2.MAVLINK_MSG_ID_SIMSTATE, 50.0),
+                       (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10.0),
+                       (mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 4.0)):
+        result = await link.set_interval(msg_id, hz)
+        if result != mavlink2.MAV_RESULT_ACCEPTED:
+            say(f"SET_MESSAGE_INTERVAL {msg_id} {hz} Hz: result {result}")
+
+
+async def set_params(link: SitlLink, params: Sequence[tuple[str, float]], *, any_of: bool = False) -> None:
+    """PARAM_SET each; all must be taken (``any_of``: at least one, for names that differ between firmwares)."""
+    taken = [name for name, value in params if await link.set_param(name, value)]
+    for name, value in params:
+        say(f"param {name} = {value:g}: {'set' if name in taken else 'NOT taken (unknown to this firmware?)'}")
+    if not taken if any_of else len(taken) < len(params):
+        raise QuadlocdError("ArduPilot did not take " + ", ".join(n for n, _ in params if n not in taken))
+
+
+async def configure_sitl(link: SitlLink, opts: Options) -> None:
+    """The options' parameters, by PARAM_SET before the EKF gets its origin (all take effect
+    without a reboot: the EKF3 source parameters are read each time they are used, GUIDED reads
+    the waypoint speed when it is entered)."""
+    if opts.speed_mps is not None:
+        await set_params(link, (("WPNAV_SPEED", round(opts.speed_mps * 100.0)), ("WP_SPD", opts.speed_mps)),
+                         any_of=True)
+    if opts.wind_mps is not None:
+        # SIM_WIND_T 1: the same wind at every height (the default square law scales it down near the ground)
+        await set_params(link, (("SIM_WIND_SPD", opts.wind_mps), ("SIM_WIND_DIR", WIND_FROM_DEG),
+                                ("SIM_WIND_TURB", 0.0), ("SIM_WIND_T", 1.0)))
+    if opts.ekf_sources == "position-only":
+        await set_params(link, POSITION_ONLY_PARAMS)
+
+
+def flow_truth(s: TruthSample, armed: bool) -> FlowTruth:
+    """The flow model's view of one truth sample."""
+    return FlowTruth(v_n=s.vel, q_nb=quat_from_euler(*s.euler), euler=s.euler, f_b=s.f_b, motors_on=armed)
+
+
+async def fly(link: SitlLink, opts: Options, tracker: Tracker, result: FlightResult,
+              on_leg: Callable[[int], None]) -> None:
+    """GUIDED, arm, take off, the square, land; fills ``result``. ``on_leg(n)`` when leg n starts."""
     if not await link.set_mode(COPTER_MODE_GUIDED):
         raise QuadlocdError("ArduPilot refused GUIDED (no position estimate?)")
     say("mode GUIDED")
     deadline = time.monotonic() + 60.0
     while not link.armed:
-        result = await link.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-        if result == mavlink2.MAV_RESULT_ACCEPTED and await until(lambda: link.armed, 3.0):
+        ack = await link.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        if ack == mavlink2.MAV_RESULT_ACCEPTED and await until(lambda: link.armed, 3.0):
             break
         if time.monotonic() > deadline:
             raise QuadlocdError("ArduPilot did not arm in 60 s (see the PreArm messages above)")
         await asyncio.sleep(2.0)
     say("armed")
     tracker.phase = "takeoff"
-    result = await link.command(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, opts.height_m)
-    if result != mavlink2.MAV_RESULT_ACCEPTED:
-        raise QuadlocdError(f"takeoff refused (MAV_RESULT {result})")
+    ack = await link.command(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, opts.height_m)
+    if ack != mavlink2.MAV_RESULT_ACCEPTED:
+        raise QuadlocdError(f"takeoff refused (MAV_RESULT {ack})")
     if not await until(lambda: link.local is not None and -link.local[1][2] >= 0.9 * opts.height_m, 30.0):
         raise QuadlocdError(f"did not climb to {opts.height_m} m in 30 s")
     await asyncio.sleep(2.0)  # settle
     assert link.local is not None
-    start = (float(link.local[1][0]), float(link.local[1][1]))
-    corners: list[Corner] = []
+    result.start_ne = (float(link.local[1][0]), float(link.local[1][1]))
+    result.planned = square_waypoints(result.start_ne, opts.square_m, opts.height_m)
     t_boot = time.monotonic()
-    for i, target in enumerate(square_waypoints(start, opts.square_m, opts.height_m), 1):
-        tracker.phase = "square"
+    tracker.phase = "square"
+    for i, target in enumerate(result.planned, 1):
         say(f"corner {i}/4: N {target[0]:.2f} E {target[1]:.2f} D {target[2]:.2f}")
-        corners.append(await fly_to(link, target, opts.accept_m, round((time.monotonic() - t_boot) * 1e3),
-                                    timeout_s=20.0 + opts.square_m / 0.5))
-        if not corners[-1].reached:
+        on_leg(i)
+        result.corners.append(await fly_to(link, target, opts.accept_m, round((time.monotonic() - t_boot) * 1e3),
+                                           timeout_s=20.0 + opts.square_m / 0.5))
+        if not result.corners[-1].reached:
             break
     tracker.phase = "land"
     if not await link.set_mode(COPTER_MODE_LAND):
         raise QuadlocdError("ArduPilot refused LAND")
     say("mode LAND")
-    landed = await until(lambda: not link.armed, 60.0)
-    say("landed and disarmed" if landed else "still armed 60 s after LAND")
+    result.landed = await until(lambda: not link.armed, 60.0)
+    if result.landed:
+        say("landed and disarmed")
+    else:  # on the ground outside the hall, or still descending after a flyaway: stop the motors
+        say("still armed 60 s after LAND: forced disarm")
+        await link.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, FORCE_DISARM_MAGIC)
     tracker.phase = "ground"
-    return corners, landed
 
 
 async def fly_to(link: SitlLink, target: Vec3, accept_m: float, boot_ms: int, timeout_s: float) -> Corner:
@@ -803,45 +1007,65 @@ async def _run_on(link: SitlLink, opts: Options, room: Room) -> int:
     say(f"connecting to SITL at {opts.sitl} (SERIAL0) ...")
     await link.connect(60.0)
     say(f"autopilot system {link.target_system}: mode {link.custom_mode}, {'armed' if link.armed else 'disarmed'}")
-    for msg_id, hz in ((mavlink2.MAVLINK_MSG_ID_SIM_STATE, 50.0), (mavlink2.MAVLINK_MSG_ID_SIMSTATE, 50.0),
-                       (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 10.0),
-                       (mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 4.0)):
-        result = await link.set_interval(msg_id, hz)
-        if result != mavlink2.MAV_RESULT_ACCEPTED:
-            say(f"SET_MESSAGE_INTERVAL {msg_id} {hz} Hz: result {result}")
+    await request_streams(link)
     if not await until(lambda: link.truth.latest is not None, 10.0):
         say("no SIM_STATE from the autopilot: is this ArduPilot SITL?")
         return 1
     s = link.truth.latest
     assert s is not None
     say(f"truth at NED {s.ned[0]:.2f}, {s.ned[1]:.2f}, {s.ned[2]:.2f} m from --home "
-        "(should be ~0: --home must equal sim_vehicle.py --custom-location)")
+        "(should be ~0: --home must equal SITL's --home / sim_vehicle.py --custom-location)")
     if math.hypot(s.ned[0], s.ned[1]) > 5.0:
-        say("the vehicle is more than 5 m from --home: give --home the LAT,LON,ALT of sim_vehicle.py --custom-location")
+        say("the vehicle is more than 5 m from --home: give --home the LAT,LON,ALT of SITL's home")
         return 2
+    await configure_sitl(link, opts)
     mag = await measure_mag_site(link)
     say(f"SITL's field: declination {mag.declination_deg:.2f} deg, {mag.field_ut:.2f} uT, inclination "
         f"{mag.inclination_deg:.2f} deg")
+
+    bus: LiveSfm3000Bus | None = None
+    if opts.flow_sim:
+        bus = LiveSfm3000Bus(wind_ned(opts.wind_mps or 0.0, WIND_FROM_DEG), np.random.default_rng(opts.seed + 1))
+        flow_bus = bus
+        link.on_truth = lambda sample: setattr(flow_bus, "latest", flow_truth(sample, link.armed))
+    outage = opts.outage
+
+    def silent() -> bool:
+        return outage is not None and outage.active(time.monotonic())
+
+    def on_leg(leg: int) -> None:
+        if outage is None:
+            return
+        outage.begin_leg(leg, time.monotonic())
+        if leg == outage.leg and outage.start is not None:
+            say(f"  the hedgehog falls silent for {outage.duration_s:g} s from 1 s into this leg")
+            if bus is not None and opts.flow_fail is not None:
+                bus.fail_at(opts.flow_fail, outage.start + opts.flow_fail_at_s)
 
     log_file = (opts.workdir / "daemon.log").open("a", encoding="utf-8")
     setup_logging("info", "console", stream=log_file)
     pty = PtyHedgehog(opts.workdir / "hedgehog")
     cfg = daemon_config(home=opts.home, room=room, hedgehog=pty.path, recordings=opts.workdir / "recordings",
-                        mavlink_url=opts.daemon_url, mag=mag)
+                        mavlink_url=opts.daemon_url, mag=mag,
+                        flow=flow_config(SITL_FLOW_MODEL) if opts.flow_sim else None,
+                        speed_estimate=opts.ekf_sources == "full")
     (opts.workdir / "quadlocd-sitl.toml").write_text(dump_toml(cfg), encoding="utf-8")
-    tracker = Tracker(link)
+    tracker = Tracker(link, silent)
     link.on_local = tracker.on_local
     pty.plug()
-    daemon = Daemon(cfg, notifier=Notifier({}), observer=tracker.on_solution)
+    daemon = Daemon(cfg, bus_factory=bus.open if bus is not None else None, notifier=Notifier({}),
+                    observer=tracker.on_solution)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     daemon_task = loop.create_task(daemon.run(stop), name="daemon")
-    hedgehog = loop.create_task(hedgehog_task(link, pty, room, np.random.default_rng(opts.seed)), name="hedgehog")
+    hedgehog = loop.create_task(hedgehog_task(link, pty, room, np.random.default_rng(opts.seed), silent),
+                                name="hedgehog")
     say(f"daemon started: {opts.daemon_url} (SERIAL2), hedgehog {pty.path}, config "
-        f"{opts.workdir / 'quadlocd-sitl.toml'}, log {opts.workdir / 'daemon.log'}")
-    corners: list[Corner] = []
-    landed = False
-    flight = loop.create_task(_flight(link, opts, tracker), name="flight")
+        f"{opts.workdir / 'quadlocd-sitl.toml'}, log {opts.workdir / 'daemon.log'}"
+        + (", SFM3000 simulated on its I2C bus" if bus is not None else ""))
+    result = FlightResult()
+    flight = loop.create_task(_flight(link, opts, tracker, result, on_leg), name="flight")
+    failure: str | None = None
     try:
         assert link.lost is not None
         waiting: set[asyncio.Future[Any]] = {flight, link.lost, daemon_task}
@@ -851,7 +1075,7 @@ async def _run_on(link: SitlLink, opts: Options, room: Room) -> int:
             for task in done:
                 task.result()  # raises what ended the run
             raise QuadlocdError("the daemon stopped")
-        corners, landed = flight.result()
+        flight.result()
     except asyncio.CancelledError:  # Ctrl-C: ask for LAND on the way out
         flight.cancel()
         if link.armed:
@@ -861,6 +1085,7 @@ async def _run_on(link: SitlLink, opts: Options, room: Room) -> int:
                     float(mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(COPTER_MODE_LAND), 0, 0, 0, 0, 0))
         raise
     except Exception as exc:  # the flight's, the link's or the daemon's failure: land, then the summary
+        failure = str(exc)
         say(f"FAILED: {exc}")
         if link.armed:
             with contextlib.suppress(Exception):
@@ -872,20 +1097,21 @@ async def _run_on(link: SitlLink, opts: Options, room: Room) -> int:
             await asyncio.wait_for(daemon_task, 5.0)
         pty.unplug()
         log_file.close()
-    return summary(tracker, daemon, corners, landed, opts)
+    return summary(tracker, daemon, result, opts, bus, failure)
 
 
-async def _flight(link: SitlLink, opts: Options, tracker: Tracker) -> tuple[list[Corner], bool]:
-    say("waiting for ArduPilot's EKF to use external navigation ...")
-    deadline = time.monotonic() + opts.ready_timeout_s
+async def wait_extnav(link: SitlLink, tracker: Tracker, timeout_s: float) -> None:
+    """Until EKF3 navigates on external navigation: absolute horizontal position, the origin
+    known and LOCAL_POSITION_NED arriving; asks for GPS_GLOBAL_ORIGIN every 2 s until then."""
+    deadline = time.monotonic() + timeout_s
     next_request = 0.0
     while True:
         local_fresh = link.local is not None and time.time() - link.local[0] < 1.0
         if ekf_uses_extnav(link.ekf_flags) and link.origin is not None and local_fresh:
-            break
+            return
         if time.monotonic() > deadline:
             raise QuadlocdError(
-                f"no external navigation after {opts.ready_timeout_s:.0f} s: EKF flags 0x{link.ekf_flags:04x} "
+                f"no external navigation after {timeout_s:.0f} s: EKF flags 0x{link.ekf_flags:04x} "
                 f"({ekf_flag_names(link.ekf_flags)}), origin {'set' if link.origin else 'NOT set'}, daemon "
                 f"{tracker.daemon_mode} (sitl/README.md, Troubleshooting)")
         if time.monotonic() >= next_request and link.origin is None:
@@ -894,31 +1120,117 @@ async def _flight(link: SitlLink, opts: Options, tracker: Tracker) -> tuple[list
                 link.target_system, AUTOPILOT_COMPONENT_ID, mavlink2.MAV_CMD_REQUEST_MESSAGE, 0,
                 float(mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN), 0, 0, 0, 0, 0, 0))
         await asyncio.sleep(0.2)
+
+
+async def reboot_on_ground(link: SitlLink, tracker: Tracker) -> float:
+    """Reboot SITL (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN 1), connect again, wait until EKF3 is back
+    on external navigation; the seconds from the command to that."""
+    say("rebooting SITL on the ground (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN 1) ...")
+    link.expecting_drop = True
+    t0 = time.monotonic()
+    ack = await link.command(mavlink2.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1.0, attempts=1)
+    say(f"reboot command: MAV_RESULT {ack}")
+    if not await until(link.dropped.is_set, 20.0):
+        raise QuadlocdError("SITL did not close the connection in 20 s after the reboot command")
+    await link.reconnect_after_reboot(60.0)
+    say(f"connected again {time.monotonic() - t0:.1f} s after the reboot command")
+    await request_streams(link)
+    await wait_extnav(link, tracker, 60.0)
+    elapsed = time.monotonic() - t0
+    say(f"EKF3 back on external navigation {elapsed:.1f} s after the reboot command")
+    return elapsed
+
+
+async def _flight(link: SitlLink, opts: Options, tracker: Tracker, result: FlightResult,
+                  on_leg: Callable[[int], None]) -> None:
+    say("waiting for ArduPilot's EKF to use external navigation ...")
+    await wait_extnav(link, tracker, opts.ready_timeout_s)
     say("ArduPilot navigates on quadlocd's external navigation")
+    if opts.reboot_first:
+        result.reboot_recovery_s = math.inf
+        result.reboot_recovery_s = await reboot_on_ground(link, tracker)
     await asyncio.sleep(3.0)
-    return await fly(link, opts, tracker)
+    await fly(link, opts, tracker, result, on_leg)
 
 
-def summary(tracker: Tracker, daemon: Daemon, corners: Sequence[Corner], landed: bool, opts: Options) -> int:
-    print("\n=== summary ===")
+def _finite_or_none(x: Any) -> Any:
+    """JSON has no NaN/inf: those become null, recursively."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite_or_none(v) for v in x]
+    return x
+
+
+def summary(tracker: Tracker, daemon: Daemon, result: FlightResult, opts: Options, bus: LiveSfm3000Bus | None,
+            failure: str | None) -> int:
+    """Prints the summary (and writes ``--samples`` / ``--json``); the exit code."""
+    out = _Console.stream
+    print("\n=== summary ===", file=out)
     for phase in ("takeoff", "square", "land"):
         if phase in tracker.fc:
-            print(f"ArduPilot LOCAL_POSITION_NED vs truth, {phase:7s}: {tracker.fc[phase].describe()}")
+            print(f"ArduPilot LOCAL_POSITION_NED vs truth, {phase:7s}: {tracker.fc[phase].describe()}", file=out)
     for phase in ("takeoff", "square", "land"):
         if phase in tracker.daemon:
-            print(f"quadlocd's own solution vs truth,     {phase:7s}: {tracker.daemon[phase].describe()}")
-    for i, c in enumerate(corners, 1):
+            print(f"quadlocd's own solution vs truth,     {phase:7s}: {tracker.daemon[phase].describe()}", file=out)
+    for i, c in enumerate(result.corners, 1):
         state = f"truth {c.truth_error_m:.3f} m from it" if c.reached else "NOT reached"
-        print(f"corner {i} N {c.target[0]:6.2f} E {c.target[1]:6.2f}: {state}")
+        print(f"corner {i} N {c.target[0]:6.2f} E {c.target[1]:6.2f}: {state}", file=out)
     st = daemon.stats
     print(f"daemon: {st.vision_sent} vision messages sent, origin sent {st.origin_sent}x / confirmed "
           f"{st.origin_confirmed}x, transitions: " + (", ".join(f"{k} {v}" for k, v in sorted(st.notices.items()))
-                                                      or "none"))
-    problems = judge(corners, tracker.fc.get("square", ErrorStats()), opts.tolerance_m, landed)
+                                                      or "none"), file=out)
+    path = [result.start_ne, *[(c[0], c[1]) for c in result.planned]] if result.start_ne is not None else []
+    corner_errors = [c.truth_error_m if c.reached else math.nan for c in result.corners]
+    figures = safety_figures(tracker.samples, path, corner_errors, corner_limit_m=opts.tolerance_m) \
+        if path else None
+    if figures is not None:
+        print("safety: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
+                                     for k, v in figures.items()), file=out)
+    if result.reboot_recovery_s is not None:
+        print(f"reboot: back on external navigation after {result.reboot_recovery_s:.1f} s", file=out)
+    problems = judge(result.corners, tracker.fc.get("square", ErrorStats()), opts.tolerance_m, result.landed)
+    if figures is not None:
+        problems += safety_problems(figures, result.reboot_recovery_s)
+    if failure is not None:
+        problems.insert(0, failure)
+    if opts.samples is not None:
+        write_samples(opts.samples, tracker.samples)
+    if opts.json_out is not None:
+        o = opts.outage
+        doc = {
+            "options": {"square_m": opts.square_m, "height_m": opts.height_m, "speed_mps": opts.speed_mps,
+                        "ekf_sources": opts.ekf_sources, "wind_mps": opts.wind_mps, "wind_from_deg": WIND_FROM_DEG,
+                        "flow": "sim" if opts.flow_sim else "off", "flow_fail": opts.flow_fail,
+                        "flow_fail_at_s": opts.flow_fail_at_s, "reboot_first": opts.reboot_first},
+            "start_ne": result.start_ne,
+            "planned_corners": result.planned,
+            "corners": [{"target": c.target, "reached": c.reached, "truth_error_m": c.truth_error_m}
+                        for c in result.corners],
+            "fc_vs_truth": fc_phase_stats(tracker.samples),
+            "daemon_vs_truth": {k: error_stats(v.h, v.v) for k, v in tracker.daemon.items()},
+            "outage": None if o is None else {
+                "leg": o.leg, "duration_s": o.duration_s, "start_s": None if o.start is None else o.start - T0,
+                "end_s": None if o.start is None else o.start + o.duration_s - T0},
+            "flow_sensor": None if bus is None else {"reads": bus.reads, "errors": bus.errors},
+            "reboot_recovery_s": result.reboot_recovery_s,
+            "safety": figures,
+            "daemon": {"vision_sent": st.vision_sent, "transitions": dict(st.notices)},
+            "problems": problems,
+            "passed": not problems,
+        }
+        text = json.dumps(_finite_or_none(doc), indent=1)
+        if str(opts.json_out) == "-":
+            print(text, flush=True)
+        else:
+            opts.json_out.write_text(text + "\n", encoding="utf-8")
     if problems:
-        print("FAILED: " + "; ".join(problems))
+        print("FAILED: " + "; ".join(problems), file=out)
         return 1
-    print(f"passed: the {opts.square_m:g} m square was flown on external navigation within {opts.tolerance_m} m")
+    print(f"passed: the {opts.square_m:g} m square was flown on external navigation within {opts.tolerance_m} m",
+          file=out)
     return 0
 
 
@@ -929,19 +1241,41 @@ def parse_args(argv: Sequence[str] | None = None) -> Options:
     p.add_argument("--daemon-url", default="tcp:127.0.0.1:5763",
                    help="the daemon's link to SITL, its [mavlink] url (SERIAL2 = TELEM2); default %(default)s")
     p.add_argument("--home", default="-35.363261,149.165230,584",
-                   help="SITL's home LAT,LON,ALT[,HDG], the same as sim_vehicle.py --custom-location; write "
-                        "--home=LAT,... (a negative latitude would read as an option); default %(default)s (CMAC)")
+                   help="SITL's home LAT,LON,ALT[,HDG], as given to SITL (--home, or sim_vehicle.py "
+                        "--custom-location); write --home=LAT,... (a negative latitude would read as an option); "
+                        "default %(default)s (CMAC)")
     p.add_argument("--square", type=float, default=4.0, help="side of the square, m; default %(default)s")
     p.add_argument("--height", type=float, default=1.5, help="flight height above home, m; default %(default)s")
+    p.add_argument("--speed", type=float, metavar="M/S",
+                   help="horizontal waypoint speed, m/s (WPNAV_SPEED / WP_SPD by PARAM_SET); default: the "
+                        "parameter files' (1 m/s)")
     p.add_argument("--tolerance", type=float, default=0.5,
                    help="largest horizontal error of ArduPilot's position and at the corners, m; default %(default)s")
     p.add_argument("--accept-radius", type=float, default=0.25,
                    help="a corner is reached when ArduPilot holds within this, m; default %(default)s")
+    p.add_argument("--outage-leg", type=int, metavar="N",
+                   help="the hedgehog falls silent from 1 s into leg N of the square (1-4; leg 1 = the first side)")
+    p.add_argument("--outage-s", type=float, metavar="S", help="length of the outage, s (with --outage-leg)")
+    p.add_argument("--ekf-sources", choices=("full", "position-only"), default="full",
+                   help="full: the parameter files' EKF3 sources (ext nav position, velocity, yaw); position-only: "
+                        "ext nav horizontal position, baro height, compass yaw, no velocity; default %(default)s")
+    p.add_argument("--wind", type=float, metavar="M/S",
+                   help=f"SITL's steady wind, m/s, from {WIND_FROM_DEG:g} deg, no turbulence; default: none")
+    p.add_argument("--flow", choices=("off", "sim"), default="off",
+                   help="sim: an SFM3000 on the daemon's I2C bus, fed from SITL's truth; default %(default)s")
+    p.add_argument("--flow-fail", choices=("stuck", "dead"),
+                   help="the flow sensor sticks at its last word (stuck) or stops answering (dead) in the outage")
+    p.add_argument("--flow-fail-at", type=float, default=0.0, metavar="S",
+                   help="seconds into the outage at which --flow-fail starts; default %(default)s")
+    p.add_argument("--reboot-first", action="store_true",
+                   help="reboot SITL on the ground once EKF3 navigates on quadlocd, wait until it does again, then fly")
+    p.add_argument("--samples", type=Path, metavar="FILE", help="CSV, one row per LOCAL_POSITION_NED")
+    p.add_argument("--json", type=Path, metavar="FILE", help="JSON summary; - for stdout (the lines go to stderr)")
     p.add_argument("--workdir", type=Path, default=Path("/tmp/quadlocd-sitl"),
                    help="pty link, config, daemon log and recordings; default %(default)s")
     p.add_argument("--ready-timeout", type=float, default=120.0,
                    help="wait this long for ArduPilot to use external navigation, s; default %(default)s")
-    p.add_argument("--seed", type=int, default=1, help="seed of the range noise; default %(default)s")
+    p.add_argument("--seed", type=int, default=1, help="seed of the range and flow noise; default %(default)s")
     a = p.parse_args(argv)
     try:
         home = parse_home(a.home)
@@ -953,12 +1287,28 @@ def parse_args(argv: Sequence[str] | None = None) -> Options:
         p.error("--sitl and --daemon-url must be different SITL ports")
     if not (0.0 < a.square <= 10.0 and 0.5 <= a.height <= 3.0 and a.tolerance > 0.0 and a.accept_radius > 0.0):
         p.error("--square in (0, 10] m, --height in [0.5, 3] m (indoors), --tolerance and --accept-radius > 0")
+    if a.speed is not None and not 0.1 <= a.speed <= 5.0:
+        p.error("--speed in [0.1, 5] m/s")
+    if (a.outage_leg is None) != (a.outage_s is None):
+        p.error("--outage-leg and --outage-s go together")
+    if a.outage_leg is not None and not (1 <= a.outage_leg <= 4 and a.outage_s > 0.0):
+        p.error("--outage-leg in 1..4, --outage-s > 0")
+    if a.wind is not None and not 0.0 <= a.wind <= 10.0:
+        p.error("--wind in [0, 10] m/s")
+    if a.flow_fail is not None and (a.flow != "sim" or a.outage_leg is None):
+        p.error("--flow-fail needs --flow sim and an outage (--outage-leg, --outage-s)")
+    if not a.flow_fail_at >= 0.0:
+        p.error("--flow-fail-at >= 0")
     return Options(a.sitl, a.daemon_url, home, a.square, a.height, a.tolerance, a.accept_radius, a.workdir,
-                   a.ready_timeout, a.seed)
+                   a.ready_timeout, a.seed, speed_mps=a.speed,
+                   outage=Outage(a.outage_leg, a.outage_s) if a.outage_leg is not None else None,
+                   ekf_sources=a.ekf_sources, wind_mps=a.wind, flow_sim=a.flow == "sim", flow_fail=a.flow_fail,
+                   flow_fail_at_s=a.flow_fail_at, reboot_first=a.reboot_first, samples=a.samples, json_out=a.json)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     opts = parse_args(argv)
+    _Console.stream = sys.stderr if str(opts.json_out) == "-" else sys.stdout
     try:
         return asyncio.run(run(opts))
     except QuadlocdError as exc:

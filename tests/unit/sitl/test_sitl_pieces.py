@@ -29,6 +29,8 @@ BASE_PARM = ROOT / "configs" / "ardupilot-externalnav.parm"
 
 
 def _load():
+    if str(SCRIPT.parent) not in sys.path:  # its siblings sitl_figures, sitl_flow (as `python sitl/run_sitl.py`)
+        sys.path.insert(0, str(SCRIPT.parent))
     spec = importlib.util.spec_from_file_location("run_sitl", SCRIPT)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
@@ -342,3 +344,70 @@ def test_sitl_parm_on_top_of_the_base_file_keeps_external_navigation():
         assert merged[f"EK3_SRC1_{axis}"] == 6
     assert merged["GPS1_TYPE"] == 0
     assert merged.get("COMPASS_ENABLE", 1) == 1  # the daemon's magnetometer comes from RAW_IMU
+
+
+# --- the cases' options, the outage, the safety verdict ----------------------------------------------------
+
+
+def test_case_options(tmp_path):
+    o = rs.parse_args([])
+    assert (o.speed_mps, o.outage, o.ekf_sources, o.wind_mps, o.flow_sim, o.flow_fail, o.reboot_first) == (
+        None, None, "full", None, False, None, False)
+    o = rs.parse_args(["--square", "6", "--speed", "1.5", "--outage-leg", "3", "--outage-s", "12", "--ekf-sources",
+                       "position-only", "--flow", "sim", "--wind", "0.2", "--flow-fail", "stuck", "--flow-fail-at",
+                       "2", "--reboot-first", "--samples", str(tmp_path / "s.csv"), "--json", "-"])
+    assert (o.square_m, o.speed_mps, o.ekf_sources, o.wind_mps, o.flow_sim) == (6.0, 1.5, "position-only", 0.2, True)
+    assert (o.outage.leg, o.outage.duration_s, o.outage.start) == (3, 12.0, None)
+    assert (o.flow_fail, o.flow_fail_at_s, o.reboot_first) == ("stuck", 2.0, True)
+    assert o.samples == tmp_path / "s.csv" and str(o.json_out) == "-"
+    for bad in (["--outage-leg", "3"], ["--outage-s", "5"], ["--outage-leg", "5", "--outage-s", "5"],
+                ["--outage-leg", "1", "--outage-s", "0"], ["--speed", "0"], ["--ekf-sources", "gps"],
+                ["--flow-fail", "stuck", "--outage-leg", "1", "--outage-s", "5"],  # without --flow sim
+                ["--flow", "sim", "--flow-fail", "dead"],  # without an outage
+                ["--wind", "-1"]):
+        with pytest.raises(SystemExit) as e:
+            rs.parse_args(bad)
+        assert e.value.code == 2
+
+
+def test_outage_starts_1_s_into_its_leg():
+    o = rs.Outage(leg=3, duration_s=12.0)
+    o.begin_leg(2, 100.0)
+    assert o.start is None and not o.active(100.0)
+    o.begin_leg(3, 200.0)
+    assert o.start == 201.0
+    assert not o.active(200.9) and o.active(201.0) and o.active(212.9) and not o.active(213.0)
+    o.begin_leg(3, 300.0)  # once only
+    assert o.start == 201.0
+
+
+def test_safety_problems():
+    ok = {"confident_while_wrong": False}
+    assert rs.safety_problems(ok, None) == []
+    assert rs.safety_problems(ok, 12.5) == []
+    assert rs.safety_problems(ok, 30.5) == ["back on external navigation 30.5 s after the reboot (> 30 s)"]
+    assert rs.safety_problems(ok, math.inf) == ["back on external navigation inf s after the reboot (> 30 s)"]
+    assert rs.safety_problems({"confident_while_wrong": True}, None) == [
+        "EKF3 claimed an absolute horizontal position while more than 3 m from the truth"]
+
+
+def test_config_with_the_simulated_flow_sensor_and_position_only(tmp_path):
+    import sitl_flow
+
+    cfg = rs.daemon_config(home=CMAC, room=rs.make_room(), hedgehog=tmp_path / "h", recordings=tmp_path,
+                           mavlink_url="tcp:127.0.0.1:5763", mag=rs.MagSite(0.0, 50.0, -60.0),
+                           flow=sitl_flow.flow_config(sitl_flow.SITL_FLOW_MODEL), speed_estimate=False)
+    assert cfg.flow.enabled and cfg.flow.scale_factor == 1.1 and cfg.flow.axis_body == (1.0, 0.0, 0.0)
+    assert cfg.output.speed_estimate is False  # VISION_POSITION_ESTIMATE only
+    assert dict(rs.POSITION_ONLY_PARAMS) == {"EK3_SRC1_POSXY": 6, "EK3_SRC1_VELXY": 0, "EK3_SRC1_VELZ": 0,
+                                             "EK3_SRC1_POSZ": 1, "EK3_SRC1_YAW": 1, "COMPASS_USE": 1}
+
+
+def test_truth_carried_to_the_sample_time():
+    s = rs.TruthSample(10.0, np.array([1.0, 2.0, -1.5]), (0.0, 0.0, 0.0), np.array([1.0, -2.0, 0.5]))
+    assert np.allclose(s.position_at(10.1), (1.1, 1.8, -1.45))
+
+
+def test_json_has_no_nan():
+    assert rs._finite_or_none({"a": [math.nan, 1.0, (math.inf, 2)], "b": "x"}) == {"a": [None, 1.0, [None, 2]],
+                                                                                 "b": "x"}
