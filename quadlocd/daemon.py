@@ -97,6 +97,8 @@ def requested_rates(cfg: Config) -> dict[int, float]:
         mavlink2.MAVLINK_MSG_ID_SCALED_PRESSURE: m.pressure_rate_hz,
         mavlink2.MAVLINK_MSG_ID_ATTITUDE: m.attitude_rate_hz,
         mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+        # the land detector's state: zero-velocity updates only on the ground (docs/estimator.md)
+        mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
     }
     return {k: v for k, v in rates.items() if v > 0.0}
 
@@ -398,7 +400,7 @@ class Daemon:
         while True:
             await asyncio.sleep(HOUSEKEEPING_S)
             now = time.monotonic()
-            for notice in self.health.tick(clock.now()):
+            for notice in self.health.tick(clock.now(), self.pipeline.decoder.heard):
                 self._notify(notice)
             self._origin()
             if not self.ready and self.pipeline.estimator.initialised:

@@ -107,6 +107,26 @@ class AttitudeEvent:
     t_source: float | None = None
 
 
+class LandedState(enum.IntEnum):
+    """MAVLink MAV_LANDED_STATE, as EXTENDED_SYS_STATE carries it (ArduCopter's land detector)."""
+
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleStateEvent:
+    """What the flight controller says of the vehicle at arrival time ``t``: ``armed`` (HEARTBEAT) or the
+    land detector's ``landed`` state (EXTENDED_SYS_STATE); None where the message does not say."""
+
+    t: float
+    armed: bool | None = None
+    landed: LandedState | None = None
+
+
 SensorEvent = (
     ImuEvent
     | MagEvent
@@ -116,5 +136,6 @@ SensorEvent = (
     | HedgePositionEvent
     | BeaconPositionsEvent
     | AttitudeEvent
+    | VehicleStateEvent
 )
 """Anything a producer may push into the pipeline."""

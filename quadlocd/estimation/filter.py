@@ -37,7 +37,15 @@ When to fuse (this module) is kept apart from how (``measurements``, ``kalman``)
 - **Barometric height** (``full``): the offset between baro and NED height is learned slowly
   while the ultrasonic height is good, then every baro sample constrains the height. Four
   beacons at one height see height poorly near their plane; the barometer does not.
-- **ZUPT/ZARU** while still on the ground (every strategy: the paper's flights start still).
+- **ZUPT/ZARU** while still and known to be on the ground (:mod:`ground`: the FC's land detector or
+  armed state, or before the first take-off; never in flight), every strategy.
+- **Without a flow reading, no zeros in dead reckoning** (flow disabled, dead, or silent in the interval):
+  the forward velocity is then unobserved, the zeros hold only the other two components, and a zero the
+  flight violates (a GUIDED corner, ArduPilot's cross-track corrections with the nose on the waypoint)
+  removes real velocity with nothing to show it. Replayed from ArduCopter SITL in the loop, 6 s into an
+  outage: 0.9 m error by the INS alone, 10.1 m with the zeros. The covariance then grows as the INS's.
+- **The non-holonomic zeros check themselves** (:mod:`nhc_check`): each is fused only where the aided
+  flight showed the body velocity along its axis to stay near zero, and while the state agrees with it.
 - **Online flow calibration** (``full``): least squares of the raw flow speed against the
   EKF's own body-axis speed while ultrasonic updates are fused, in level, steady, forward flight.
 """
@@ -65,6 +73,7 @@ from quadlocd.core.events import (
     RangesEvent,
     SensorEvent,
     Source,
+    VehicleStateEvent,
 )
 from quadlocd.core.frames import dcm_from_quat, earth_rate_n, map_to_ned, quat_from_euler, quat_from_rotvec, quat_mul
 from quadlocd.core.outputs import AidStatus, Mode, NavSolution
@@ -73,16 +82,23 @@ from quadlocd.estimation import kalman
 from quadlocd.estimation.ahrs import AhrsHeading, AhrsParams
 from quadlocd.estimation.flowcal import FlowCalibration, OnlineFlowCalibration
 from quadlocd.estimation.gating import chi2_quantile, normal_quantile
+from quadlocd.estimation.ground import GroundState
 from quadlocd.estimation.heading_check import CourseHeadingCheck
 from quadlocd.estimation.magcal import field_check, tilt_compensated_heading
 from quadlocd.estimation.measurements import Measurement
-from quadlocd.estimation.measurements.body_velocity import body_velocity, sensor_axes
+from quadlocd.estimation.measurements.body_velocity import (
+    body_velocity,
+    level_axes_velocity,
+    level_velocity,
+    sensor_axes,
+)
 from quadlocd.estimation.measurements.heading import heading
 from quadlocd.estimation.measurements.height import baro_height
 from quadlocd.estimation.measurements.position import position
 from quadlocd.estimation.measurements.ranges import beacon_ranges
 from quadlocd.estimation.measurements.zero_velocity import zaru, zupt
 from quadlocd.estimation.multilateration import multilaterate
+from quadlocd.estimation.nhc_check import NhcCheck
 from quadlocd.estimation.params import EstimatorParams, HeadingSource, PositionSource
 from quadlocd.estimation.process import CovariancePropagator
 from quadlocd.estimation.qc import HeightChangeDetector, forward_velocity_sigma, vertical_velocity_sigma
@@ -94,6 +110,8 @@ Output = NavSolution | AidStatus
 _ZUPT_PERIOD_S = 0.1
 _FLOW_MAX_AGE_S = 0.25
 _MIN_RANGES = 3
+_FRESH_FIX_S = 0.2
+"""A position fused this recently counts as aided for the velocity update's zeros, s."""
 _EXTRAPOLATE_MAX_S = 0.05
 """Aiding measurements up to this long after the latest IMU sample compare with an extrapolated state."""
 
@@ -105,6 +123,8 @@ class FusionCounters:
     fused: Counter[str] = field(default_factory=Counter)
     rejected: Counter[str] = field(default_factory=Counter)
     resets: Counter[str] = field(default_factory=Counter)
+    nhc_skipped: Counter[str] = field(default_factory=Counter)
+    """Non-holonomic zeros not fused because they did not hold (:mod:`nhc_check`), by axis."""
 
 
 class _StillDetector:
@@ -192,10 +212,14 @@ class Estimator:
         self._baro_rate = _RateEstimator()
         self._alpha: float | None = None
         self._seen_marvelmind = False
+        self._ground = GroundState()
+        """Whether the vehicle stands on the ground (zero-motion updates only then); kept across restarts."""
+        self._nhc = NhcCheck()
+        """Where the non-holonomic zeros hold, learned while aided; kept across restarts."""
         self._handlers: dict[type, Callable[[Any], list[Output]]] = {
             ImuEvent: self._imu, BeaconPositionsEvent: self._beacon_positions, BaroEvent: self._baro,
             AttitudeEvent: self._attitude, MagEvent: self._mag, FlowEvent: self._flow, RangesEvent: self._ranges,
-            HedgePositionEvent: self._hedge,
+            HedgePositionEvent: self._hedge, VehicleStateEvent: self._vehicle_state,
         }
         """Handler of each event type (``handle`` dispatches on the type)."""
         self._reset_runtime()
@@ -266,6 +290,10 @@ class Estimator:
         for address, p_m in ev.beacons.items():
             self._beacons[address] = map_to_ned(p_m, self.p.map_yaw_deg, self.p.map_origin_ned_m)
         self._beacon_rows.clear()
+        return []
+
+    def _vehicle_state(self, ev: VehicleStateEvent) -> list[Output]:
+        self._ground.vehicle_state(ev)
         return []
 
     def _attitude(self, ev: AttitudeEvent) -> list[Output]:
@@ -383,9 +411,11 @@ class Estimator:
             roll, pitch, _ = _euler(self.state.q_nb)
             self._ahrs.update_gyro(ev.t, ev.omega_b - self.state.b_g, roll, pitch)
         out: list[Output] = []
+        self._nhc.rate(ev.t, float(ev.omega_b[2] - self.state.b_g[2]))
         # A steady IMU also means steady *flight*: a constant velocity in a straight line is as quiet as
-        # standing still. Still means a quiet IMU, a small estimated speed and no airflow through the tube.
-        still = still and self._slow(ev.t)
+        # standing still. Still means a quiet IMU, a small estimated speed, no airflow through the tube,
+        # and the vehicle known to be on the ground (:mod:`ground`): never in flight.
+        still = still and self._slow(ev.t) and self._ground.on_ground(ev.t)
         self._is_still = still
         if still and self.p.zupt and ev.t >= self._next_zupt_t:
             self._next_zupt_t = ev.t + _ZUPT_PERIOD_S
@@ -424,7 +454,9 @@ class Estimator:
 
     def _slow(self, t: float) -> bool:
         """The estimated speed is below ``still_speed_mps`` and the recent flow speed (if any) too."""
-        if float(np.linalg.norm(self.state.v_n)) > self.p.still_speed_mps:
+        speed = float(np.linalg.norm(self.state.v_n))
+        self._ground.speed(speed)
+        if speed > self.p.still_speed_mps:
             return False
         recent = [abs(v) for (tf, v) in self._flow_bucket if tf >= t - _FLOW_MAX_AGE_S]
         return not recent or max(recent) < 2.0 * self.p.still_speed_mps
@@ -657,6 +689,7 @@ class Estimator:
             if self._height_change is None:
                 self._height_change = HeightChangeDetector(self.p.qc, rate)
             self._alpha = self._height_change.update(ev.t, ev.pressure_pa)
+        self._ground.baro_height(baro_height_m(ev.pressure_pa))
         if not (self.initialised and self.p.strategy.position_updates and self.p.baro_height_update):
             return []
         at = self._state_at(ev.t)
@@ -712,10 +745,14 @@ class Estimator:
         v_f_raw = sum(bucket) / len(bucket) if bucket else math.nan
         if strategy.forward_velocity and bucket:
             rows.append(0)
-        aided = self.mode is Mode.AIDED
+        # Aided means fixes being fused now: in the second before an outage is declared the ranges are gone
+        # already, and nothing opposes a zero (module docstring).
+        aided = self.mode is Mode.AIDED and t - self._last_position_t <= _FRESH_FIX_S
         sigma_lat = self.p.sigma_lateral_mps
         if strategy.nhc and (self.p.nhc_while_aided or not aided):
-            rows += [1, 2]
+            # Dead reckoning: the zeros only beside a forward speed (module docstring, "without a flow reading").
+            if rows or aided:
+                rows += [1, 2]
         elif strategy.nhc:
             # Aided: the lateral zero only with a wide noise, enough to make a grossly wrong heading
             # observable from the velocity direction, too wide to bias the position by a strafe.
@@ -729,18 +766,48 @@ class Estimator:
         sigma_f = forward_velocity_sigma(pitch, qc) if strategy.quality_control else qc.sigma_vf_mps
         alpha = self._alpha if self._alpha is not None else 0.0
         sigma_v = vertical_velocity_sigma(alpha, qc) if strategy.quality_control else qc.sigma_vv_mps
+        if strategy.nhc:
+            self._nhc.learn(t, level_axes_velocity(self.state, self._axes[0]), aided)
         cal = self._flow_calibration()
         v_f = cal.apply(v_f_raw) if (cal is not None and bucket) else v_f_raw
         if self._check_heading(t, v_f):
             return []
         v_meas = np.array([v_f if bucket else 0.0, 0.0, 0.0])
-        m = body_velocity(self.state, v_meas, self._last_imu[0], self._flow_lever, axes=self._axes,
-                          sigmas=np.array([sigma_f, sigma_lat, sigma_v]))
+        m = self._velocity_measurement(v_meas, np.array([sigma_f, sigma_lat, sigma_v]))
         self._learn_flow(v_f_raw, c_nb, roll, pitch, t)
+        rows = self._checked_zeros(t, rows, m)
+        if not rows:
+            return []
         m = m.select(rows)
         source = Source.FLOW if 0 in rows else "nhc"
         status = self._fuse_sequential(source, "velocity", t, m, [self.p.velocity_gate_sigma] * len(rows))
         return [status]
+
+    def _velocity_measurement(self, v_meas: Array, sigmas: Array) -> Measurement:
+        """Rows: the flow's forward speed on the sensor axis (body frame, paper eq. 7), then the lateral and
+        vertical zeros in the sensor axis' level frame (:func:`level_velocity`: a multirotor tilts, its velocity
+        does not), all at the sensor point."""
+        assert self._last_imu is not None
+        omega = self._last_imu[0]
+        forward = body_velocity(self.state, v_meas, omega, self._flow_lever, axes=self._axes, sigmas=sigmas).select([0])
+        zeros = level_velocity(self.state, omega, self._flow_lever, axis_b=self._axes[0], sigmas=sigmas[1:])
+        return Measurement(np.concatenate([forward.z, zeros.z]), np.vstack([forward.H, zeros.H]),
+                           np.diag(np.square(sigmas)))
+
+    def _checked_zeros(self, t: float, rows: list[int], m: Measurement) -> list[int]:
+        """``rows`` less the zeros that do not hold now (:mod:`nhc_check`); the noise of those that do in ``m``."""
+        kept = []
+        for row in rows:
+            if row == 0:
+                kept.append(row)
+                continue
+            sigma = self._nhc.sigma(t, row, math.sqrt(float(m.R[row, row])), float(m.z[row]))
+            if sigma is None:
+                self.counters.nhc_skipped["lateral" if row == 1 else "vertical"] += 1
+                continue
+            m.R[row, row] = sigma * sigma
+            kept.append(row)
+        return kept
 
     def _check_heading(self, t: float, v_f: float) -> bool:
         """Reset a grossly wrong heading from the course over ground (:mod:`heading_check`); whether it was."""

@@ -56,10 +56,18 @@ IMU_PRIORITY = ("RAW_IMU", "SCALED_IMU", "HIGHRES_IMU", "SCALED_IMU2", "SCALED_I
 
 PACKET_IDS: frozenset[int] = frozenset([TUNNEL_ID] + [
     getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")
-    for name in ("TIMESYNC", *IMU_PRIORITY, "SCALED_PRESSURE", "ATTITUDE", "SYSTEM_TIME")
+    for name in ("TIMESYNC", *IMU_PRIORITY, "SCALED_PRESSURE", "ATTITUDE", "SYSTEM_TIME", "HEARTBEAT",
+                 "EXTENDED_SYS_STATE")
 ])
 """Ids of the messages the decoder reads: replay has the tlog reader leave them raw for
 :meth:`RecordingDecoder.feed_packet` (all of plain types: :func:`~quadlocd.protocols.tlog.packet_fields` reads them)."""
+
+FC_COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1
+"""The flight controller's component id (its system id is ``[mavlink] system_id``, protocols.md 4.6)."""
+
+_VEHICLE_STATE = frozenset({"HEARTBEAT", "EXTENDED_SYS_STATE"})
+"""Messages read only from the autopilot component."""
+_VEHICLE_STATE_IDS = frozenset({mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE})
 
 _MAV2_HEADER = 10
 _TUNNEL_DATA = _MAV2_HEADER + 5
@@ -118,8 +126,12 @@ class RecordingDecoder:
         self._last_mag: tuple[float, ...] | None = None
         self._last_pressure: float | None = None
         self._last_press_abs: float | None = None  # SCALED_PRESSURE.press_abs (hPa) of the last baro event
+        self.heard: dict[str, float] = {}
+        """Source -> arrival time (s) of its latest message, repeats included: a sensor at rest whose reading
+        does not change (SITL's barometer and compass) is there, though it gives no new event."""
         ids = (settings.system_id, settings.component_id)
         own = bytes(ids) + TUNNEL_ID.to_bytes(3, "little") if all(0 <= k <= 0xFF for k in ids) else None
+        self._fc_ids = (settings.system_id, FC_COMPONENT_ID)
         self._own_devices: dict[bytes, Callable[[float, bytes], list[SensorEvent]]] = {} if own is None else {
             own + PAYLOAD_MARVELMIND.to_bytes(2, "little"): self._marvelmind_bytes,
             own + PAYLOAD_SFM3000.to_bytes(2, "little"): self._sfm3000_read,
@@ -129,6 +141,7 @@ class RecordingDecoder:
         self._fc_handlers: dict[str, handler] = {
             "TIMESYNC": self._timesync, **dict.fromkeys(IMU_PRIORITY, self._imu), "SCALED_PRESSURE": self._baro,
             "ATTITUDE": self._attitude, "SYSTEM_TIME": self._system_time,
+            "HEARTBEAT": self._vehicle_state, "EXTENDED_SYS_STATE": self._vehicle_state,
         }
         """What the decoder does with each type of the FC's messages."""
 
@@ -143,6 +156,8 @@ class RecordingDecoder:
             if name == "TUNNEL":
                 return self._tunnel(arrival_s, msg)
             return self._own_message(arrival_s, msg, name)
+        if name in _VEHICLE_STATE and (msg.get_srcSystem(), msg.get_srcComponent()) != self._fc_ids:
+            return []  # another component's HEARTBEAT (a ground station, a gimbal)
         return self._fc_message(arrival_s, msg, name)
 
     def feed_packet(self, arrival_s: float, packet: bytes) -> list[SensorEvent] | None:
@@ -171,6 +186,8 @@ class RecordingDecoder:
             return self._device_bytes(arrival_s, tunnel)
         if msg_id not in PACKET_IDS or (msg := packet_fields(packet)) is None:
             return None
+        if msg_id in _VEHICLE_STATE_IDS and (system_id, component_id) != self._fc_ids:
+            return []
         name = msg.get_type()
         return self._own_message(arrival_s, msg, name) if own else self._fc_message(arrival_s, msg, name)
 
@@ -198,6 +215,13 @@ class RecordingDecoder:
         t = self._fc_time(arrival_s, msg, name)
         ev = mavlink.attitude_to_event(msg, t) if t is not None else None
         return [ev] if isinstance(ev, AttitudeEvent) else []
+
+    def _vehicle_state(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
+        """The FC's armed (HEARTBEAT) or landed (EXTENDED_SYS_STATE) state, at arrival (the callers pass only the
+        autopilot's: :data:`_VEHICLE_STATE`)."""
+        ev = mavlink.heartbeat_to_event(msg, arrival_s) if name == "HEARTBEAT" \
+            else mavlink.extended_sys_state_to_event(msg, arrival_s)
+        return [] if ev is None else [ev]
 
     def _system_time(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
         self._fc_time(arrival_s, msg, name)
@@ -243,6 +267,7 @@ class RecordingDecoder:
             imu, mag = convert(msg, t, not repeat)
         out: list[SensorEvent] = [imu]
         self.counters.events[Source.IMU] += 1
+        self.heard[Source.MAG] = arrival_s
         if repeat:
             # An identical reading is the FC re-sending its last compass sample, not a new one.
             self.counters.duplicates[Source.MAG] += 1
@@ -253,6 +278,7 @@ class RecordingDecoder:
         return out
 
     def _baro(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
+        self.heard[Source.BARO] = arrival_s
         if msg.press_abs == self._last_press_abs:
             # The last event's reading again (so valid, same pressure): the FC re-sending its barometer's last
             # sample (its task runs slower than the message). A duplicate, known before its time is mapped:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter, deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from quadlocd.core.events import (
@@ -189,11 +190,14 @@ class HealthMonitor:
         return [Notice(WARNING, f"QL: not sending: {withheld_reason}"[:50], "not sending to flight controller",
                        {"reason": withheld_reason})]
 
-    def tick(self, now: float) -> list[Notice]:
-        """Time passes (estimation time base, s): sources lost and back."""
+    def tick(self, now: float, heard: Mapping[str, float] | None = None) -> list[Notice]:
+        """Time passes (estimation time base, s): sources lost and back. ``heard``: source -> time (s) its
+        latest message arrived, repeats of an unchanged reading included (they give no event)."""
         out = []
         for src in sorted(self.expected):
             last = self.last_event_t.get(src)
+            if heard is not None and (h := heard.get(src)) is not None and (last is None or h > last):
+                last = h
             silent = last is None or now - last > SOURCE_TIMEOUT_S[src]
             name, effect = _SOURCE_NAMES[src]
             if silent and src not in self.lost and last is not None:

@@ -21,7 +21,15 @@ import numpy as np
 from numpy.typing import ArrayLike
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from quadlocd.core.events import AttitudeEvent, BaroEvent, ImuEvent, MagEvent, Vec
+from quadlocd.core.events import (
+    AttitudeEvent,
+    BaroEvent,
+    ImuEvent,
+    LandedState,
+    MagEvent,
+    Vec,
+    VehicleStateEvent,
+)
 from quadlocd.core.units import CDEG_TO_DEG, HPA_TO_PA, MG_TO_MPS2, MGAUSS_TO_UT, MRAD_TO_RAD, wrap_pi
 
 MavMessage: TypeAlias = Any
@@ -183,6 +191,21 @@ def attitude_to_event(msg: MavMessage, t: float) -> AttitudeEvent | None:
     )
 
 
+def heartbeat_to_event(msg: MavMessage, t: float) -> VehicleStateEvent | None:
+    """An autopilot's HEARTBEAT -> its armed state (MAV_MODE_FLAG_SAFETY_ARMED); None for a HEARTBEAT of
+    something that is no autopilot (MAV_AUTOPILOT_INVALID: a companion, a ground station, a gimbal)."""
+    if msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
+        return None
+    return VehicleStateEvent(t, armed=bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED))
+
+
+def extended_sys_state_to_event(msg: MavMessage, t: float) -> VehicleStateEvent:
+    """EXTENDED_SYS_STATE -> the land detector's state (an unknown value counts as UNDEFINED)."""
+    state = int(msg.landed_state)
+    return VehicleStateEvent(t, landed=LandedState(state) if state in LandedState._value2member_map_
+                             else LandedState.UNDEFINED)
+
+
 # --------------------------------------------------------------------------------------------
 # Building: SI values -> messages
 
@@ -260,6 +283,11 @@ def build_heartbeat_fc(custom_mode: int = 0, armed: bool = False) -> MavMessage:
         mavlink2.MAV_STATE_ACTIVE if armed else mavlink2.MAV_STATE_STANDBY,
         3,
     )
+
+
+def build_extended_sys_state(landed: LandedState) -> MavMessage:
+    """EXTENDED_SYS_STATE of a multirotor (vtol_state MAV_VTOL_STATE_UNDEFINED) in ``landed`` state."""
+    return mavlink2.MAVLink_extended_sys_state_message(mavlink2.MAV_VTOL_STATE_UNDEFINED, int(landed))
 
 
 def build_heartbeat_companion() -> MavMessage:

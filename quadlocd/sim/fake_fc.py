@@ -38,6 +38,7 @@ from quadlocd.sim.recording import (
     FC_COMPONENT_ID,
     FC_HEARTBEAT,
     FC_IMU,
+    FC_LANDED,
     FC_SYSTEM_ID,
     FC_SYSTEM_TIME,
     FcClockModel,
@@ -47,7 +48,7 @@ from quadlocd.sim.recording import (
 from quadlocd.sim.simulate import Flight
 
 _KIND_NAMES = {FC_IMU: "RAW_IMU", FC_BARO: "SCALED_PRESSURE", FC_ATTITUDE: "ATTITUDE", FC_HEARTBEAT: "HEARTBEAT",
-               FC_SYSTEM_TIME: "SYSTEM_TIME"}
+               FC_SYSTEM_TIME: "SYSTEM_TIME", FC_LANDED: "EXTENDED_SYS_STATE"}
 MIN_VISION_INTERVAL_S = 0.020
 """ArduPilot's EKF drops external-navigation samples closer than this, s."""
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from quadlocd.core.events import LandedState
 from quadlocd.core.frames import map_rotation
 from quadlocd.protocols import marvelmind, mavlink, sfm3000, tlog
 from quadlocd.sim.scenario import Scenario
@@ -114,8 +115,12 @@ def _us(start_unix_s: float, t: float) -> int:
     return round((start_unix_s + t) * 1e6)
 
 
-FC_IMU, FC_BARO, FC_ATTITUDE, FC_HEARTBEAT, FC_SYSTEM_TIME, FC_TIMESYNC = range(6)
+FC_IMU, FC_BARO, FC_ATTITUDE, FC_HEARTBEAT, FC_SYSTEM_TIME, FC_TIMESYNC, FC_LANDED = range(7)
 """Kinds of flight-controller message, in the order they are sent when simultaneous."""
+ON_GROUND_HEIGHT_M = 0.05
+"""The simulated land detector: on the ground while within this of the ground (the start height) and the
+rotors are off or the vehicle is slower than :data:`ON_GROUND_SPEED_MPS`."""
+ON_GROUND_SPEED_MPS = 0.05
 
 
 class FcClockModel(_FcClock):
@@ -124,7 +129,8 @@ class FcClockModel(_FcClock):
 
 def fc_schedule(scenario: Scenario, truth: Truth, data: SensorData) -> list[tuple[float, int, int]]:
     """The FC's streamed messages as (send time s from start, kind, sample index), sorted; none
-    while it is rebooting. HEARTBEAT and SYSTEM_TIME once a second, the index counting seconds."""
+    while it is rebooting. HEARTBEAT and SYSTEM_TIME once a second, the index counting seconds;
+    EXTENDED_SYS_STATE twice a second, the index being its landed state (:func:`landed_states`)."""
     clock = _FcClock(scenario)
     sends: list[tuple[float, int, int]] = []
     for kind, times in ((FC_IMU, data.imu_t), (FC_BARO, data.baro_t), (FC_ATTITUDE, data.att_t)):
@@ -134,8 +140,23 @@ def fc_schedule(scenario: Scenario, truth: Truth, data: SensorData) -> list[tupl
     for j in np.flatnonzero(clock.running(seconds)).tolist():
         sends.append((float(seconds[j]) + 0.0005, FC_HEARTBEAT, j))
         sends.append((float(seconds[j]) + 0.0007, FC_SYSTEM_TIME, j))
+    halves = np.arange(0.0, truth.t[-1], 0.5)
+    landed = landed_states(truth, halves)
+    for j in np.flatnonzero(clock.running(halves)).tolist():
+        sends.append((float(halves[j]) + 0.0009, FC_LANDED, int(landed[j])))
     sends.sort()
     return sends
+
+
+def landed_states(truth: Truth, t: Array) -> NDArray[np.int64]:
+    """What ArduCopter's land detector says at ``t`` (s from start), as MAV_LANDED_STATE: ON_GROUND while
+    at the ground (the start height) and still or with the rotors off, IN_AIR otherwise."""
+    k = np.clip(np.searchsorted(truth.t, t), 0, len(truth.t) - 1)
+    low = np.abs(truth.p_n[k, 2] - truth.p_n[0, 2]) < ON_GROUND_HEIGHT_M
+    slow = np.linalg.norm(truth.v_n[k], axis=1) < ON_GROUND_SPEED_MPS
+    off = ~truth.motors_on[k] if truth.motors_on is not None else np.zeros(len(k), dtype=bool)
+    on_ground = low & (slow | off)
+    return np.where(on_ground, int(LandedState.ON_GROUND), int(LandedState.IN_AIR)).astype(np.int64)
 
 
 def fc_message(kind: int, i: int, t_boot_s: float, data: SensorData, sample_boot_s: float,
@@ -153,6 +174,8 @@ def fc_message(kind: int, i: int, t_boot_s: float, data: SensorData, sample_boot
         return mavlink.build_attitude(t_boot_ms, roll, pitch, yaw, data.att_rates_b[i])
     if kind == FC_HEARTBEAT:
         return mavlink.build_heartbeat_fc(custom_mode=5, armed=True)
+    if kind == FC_LANDED:  # (the index is the state)
+        return mavlink.build_extended_sys_state(LandedState(i))
     return mavlink.build_system_time(0, t_boot_ms)
 
 

@@ -47,12 +47,14 @@ LANDING_SPEED_MPS = 0.3
 
 @dataclass(frozen=True)
 class Goto:
-    """Fly forward (nose along the path) to ``north_m, east_m`` at ``height_m`` above the floor."""
+    """Fly to ``north_m, east_m`` at ``height_m`` above the floor: nose along the path, or with
+    ``heading_deg`` (rad from true north, clockwise, in degrees) held fixed, strafing as a PosHold pilot does."""
 
     north_m: float
     east_m: float
     height_m: float
     speed_mps: float
+    heading_deg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -155,10 +157,14 @@ class _Builder:
             self.blend(p1, self.last_yaw, 0.5 * math.pi * dist / speed, airborne)
 
     def path(self, legs: Sequence[Goto]) -> None:
-        """Fly a polyline of legs without stopping (fillets at the corners), stopping at the end."""
+        """Fly a polyline of legs without stopping (fillets at the corners), stopping at the end; nose along the
+        path, or fixed at the legs' ``heading_deg`` (all legs of one path share it)."""
         pts = np.array([self.last_p] + [[g.north_m, g.east_m, -g.height_m] for g in legs])
         first_dir = pts[1, :2] - pts[0, :2]
-        if np.linalg.norm(first_dir) > 1e-6:
+        fixed = legs[0].heading_deg
+        if fixed is not None:
+            self.turn_to(math.radians(fixed), YAW_RATE_RADPS)
+        elif np.linalg.norm(first_dir) > 1e-6:
             self.turn_to(math.atan2(first_dir[1], first_dir[0]), YAW_RATE_RADPS)
         s_knots, xy, vlim_geo, heading = _fillet_path(pts[:, :2], [g.speed_mps for g in legs])
         if len(s_knots) < 2:
@@ -177,8 +183,11 @@ class _Builder:
         leg_s = _waypoint_arclengths(pts[:, :2], s_knots, xy)
         down = np.interp(s, leg_s, pts[:, 2])
         yaw0 = self.last_yaw
-        hd = np.interp(s, s_knots, heading)
-        hd = hd - hd[0] + (yaw0 + math.remainder(hd[0] - yaw0, 2.0 * math.pi))
+        if fixed is not None:  # strafing: the nose stays where the turn above put it
+            hd = np.full(len(s), yaw0)
+        else:
+            hd = np.interp(s, s_knots, heading)
+            hd = hd - hd[0] + (yaw0 + math.remainder(hd[0] - yaw0, 2.0 * math.pi))
         self._append(np.column_stack([north, east, down]), hd, True)
 
     def result(self) -> Reference:
@@ -287,6 +296,9 @@ def build_reference(route: Route, dt: float) -> Reference:
     legs: list[Goto] = []
     for item in [*route.items, None]:
         if isinstance(item, Goto):
+            if legs and item.heading_deg != legs[-1].heading_deg:  # nose-first and strafing: separate paths
+                b.path(legs)
+                legs = []
             legs.append(item)
             if len(legs) >= 2:
                 d1 = np.array([legs[-2].north_m, legs[-2].east_m]) - (

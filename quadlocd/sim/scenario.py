@@ -14,7 +14,8 @@ optional unless noted; times in seconds from the start of the recording):
 ``[timing]``: clocks and latencies of the simulated links (see :class:`Timing`).
 ``[route]``: ``start_map_m = [x, y]``, ``start_yaw_deg``, ``takeoff_height_m``,
     ``ground_before_s``, ``ground_after_s``, ``repeat`` and ``items``: a list of tables, one of
-    ``{goto = [x, y], height_m, speed_mps}`` (map-frame x, y; forward flight, nose along the path),
+    ``{goto = [x, y], height_m, speed_mps, heading_deg}`` (map-frame x, y; nose along the path, or with
+    ``heading_deg`` (true north, like ``turn_deg``) held fixed: a PosHold pilot strafing),
     ``{hover_s}``, ``{turn_deg, rate_dps}`` (turn on the spot to a true heading) or
     ``{climb_m, speed_mps}``.
 ``[dynamics]``: overrides of :class:`quadlocd.sim.trajectory.Dynamics`.
@@ -230,7 +231,7 @@ class Scenario(_Model):
 
 
 _ITEM_KEYS = {
-    "goto": {"goto", "height_m", "speed_mps"},
+    "goto": {"goto", "height_m", "speed_mps", "heading_deg"},
     "hover_s": {"hover_s"},
     "turn_deg": {"turn_deg", "rate_dps"},
     "climb_m": {"climb_m", "speed_mps"},
@@ -254,7 +255,8 @@ def _route_item(raw: dict[str, Any], inst: Installation, idx: int) -> RouteItem:
             speed = float(raw.get("speed_mps", 1.0))
             if not (0.2 <= height <= 3.5) or not (0.05 <= speed <= 5.0):
                 raise ValueError("height_m must be in [0.2, 3.5] and speed_mps in [0.05, 5]")
-            return Goto(float(p[0]), float(p[1]), height, speed)
+            heading = raw.get("heading_deg")
+            return Goto(float(p[0]), float(p[1]), height, speed, None if heading is None else float(heading))
         if kind == "hover_s":
             return Hover(float(raw["hover_s"]))
         if kind == "turn_deg":

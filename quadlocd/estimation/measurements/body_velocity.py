@@ -12,6 +12,8 @@ is corrected with the estimated bias; zero for a sensor at the IMU).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from quadlocd.core.frames import dcm_from_quat, skew
@@ -55,3 +57,45 @@ def body_velocity(state: NominalState, v_meas: Array, omega_meas_b: Array, lever
     H[:, PSI] = AC @ skew(-state.v_n)  # -AC [v x], the sign moved into the skew matrix (exact)
     H[:, BG] = axes @ skew(-lever)
     return Measurement(h - v_meas, H, np.diag(np.square(sigmas)))
+
+
+def level_velocity(state: NominalState, omega_meas_b: Array, lever_b: Array, *, axis_b: Array,
+                   sigmas: Array) -> Measurement:
+    """The non-holonomic zeros of a multirotor, in the level frame of the sensor axis: 2 rows, the horizontal
+    velocity across the axis' azimuth ``beta`` and the down velocity, both measured 0 (m/s) at the sensor point.
+
+    A multirotor tilts to accelerate and against drag, while its velocity stays horizontal: in the body
+    frame a vehicle pitched 20 deg at 3 m/s moves 1 m/s along its own vertical axis, and a zero there pulls
+    the pitch (ArduCopter SITL in the loop, issue #14). In the level frame only the heading couples:
+
+        h = [-sin(beta), cos(beta), 0; 0, 0, 1] (v_n + C_nb (omega_b x l_b)),   beta = azimuth of C_nb a,
+
+    ``H_PSI`` from the azimuth's dependence on the attitude (as for the heading, tilt terms included) and
+    from the lever arm; ``H_BG`` from the lever arm. ``sigmas`` (2,): noise std per row (m/s).
+    """
+    C_nb = dcm_from_quat(state.q_nb)
+    a = np.asarray(axis_b, dtype=float)
+    f = C_nb @ (a / np.linalg.norm(a))
+    rho2 = f[0] * f[0] + f[1] * f[1]
+    beta = math.atan2(f[1], f[0])
+    cb, sb = math.cos(beta), math.sin(beta)
+    L = np.array([[-sb, cb, 0.0], [0.0, 0.0, 1.0]])
+    lever = np.asarray(lever_b, dtype=float)
+    r_n = C_nb @ np.cross(omega_meas_b - state.b_g, lever)
+    v = state.v_n + r_n
+    H = np.zeros((2, N_STATES))
+    H[:, DV] = L
+    dbeta = np.array([-f[2] * f[0] / rho2, -f[2] * f[1] / rho2, 1.0])
+    H[:, PSI] = L @ skew(r_n)
+    H[0, PSI] += (cb * v[0] + sb * v[1]) * dbeta
+    H[:, BG] = L @ C_nb @ skew(-lever)
+    return Measurement(L @ v, H, np.diag(np.square(sigmas)))
+
+
+def level_axes_velocity(state: NominalState, axis_b: Array) -> Array:
+    """The velocity (m/s) along, across and down the level frame of the sensor axis (see :func:`level_velocity`)."""
+    f = dcm_from_quat(state.q_nb) @ np.asarray(axis_b, dtype=float)
+    beta = math.atan2(f[1], f[0])
+    cb, sb = math.cos(beta), math.sin(beta)
+    v = state.v_n
+    return np.array([cb * v[0] + sb * v[1], -sb * v[0] + cb * v[1], v[2]])

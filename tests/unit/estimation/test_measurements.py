@@ -212,3 +212,31 @@ def test_models_see_the_state_as_euler_angles_say():
     """Sanity of the yaw convention the heading model uses: yaw from quat_from_euler round-trips."""
     state = NominalState(q_nb=quat_from_euler(0.1, 0.2, -2.5))
     assert heading(state, euler_from_quat(state.q_nb)[2], 0.1).z[0] == pytest.approx(0.0, abs=1e-12)
+
+
+@EXAMPLES
+@given(states, vec3, levers, vec3)
+def test_level_velocity_jacobian(state, omega, lever, axis):
+    from quadlocd.estimation.measurements.body_velocity import level_velocity
+
+    a = axis + np.array([1.5, 0.0, 0.0])
+
+    def zeros(s):
+        return level_velocity(s, omega, lever, axis_b=a, sigmas=np.array([0.1, 0.2]))
+
+    assert_jacobian_matches_finite_differences(zeros, state)
+
+
+def test_level_velocity_ignores_the_tilt_that_the_body_frame_sees():
+    """Pitched 20 deg nose down, flying 3 m/s level along the nose: the body's own vertical axis moves at
+    3 sin(20 deg) ~ 1 m/s, the level frame's down axis not at all."""
+    from quadlocd.estimation.measurements.body_velocity import level_velocity
+
+    yaw = 0.7
+    state = NominalState(v_n=3.0 * np.array([math.cos(yaw), math.sin(yaw), 0.0]),
+                         q_nb=quat_from_euler(0.1, math.radians(-20.0), yaw))
+    body = body_velocity(state, np.zeros(3), np.zeros(3), np.zeros(3), axes=sensor_axes(np.array([1.0, 0.0, 0.0])),
+                         sigmas=np.ones(3))
+    assert abs(body.z[2]) == pytest.approx(3.0 * math.sin(math.radians(20.0)), rel=0.05)
+    level = level_velocity(state, np.zeros(3), np.zeros(3), axis_b=np.array([1.0, 0.0, 0.0]), sigmas=np.ones(2))
+    np.testing.assert_allclose(level.z, [0.0, 0.0], atol=1e-12)

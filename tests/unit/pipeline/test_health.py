@@ -60,6 +60,30 @@ def test_sources_lost_and_back_once_each() -> None:
     assert [n.event for n in h.tick(13.1)] == ["imu back"]
 
 
+def test_a_sensor_whose_reading_does_not_change_is_not_lost() -> None:
+    """SITL's barometer at rest repeats its reading; the decoder drops repeats (no event) but hears them."""
+    h = HealthMonitor({Source.BARO}, 2.0)
+    h.event(BaroEvent(t=10.0, pressure_pa=1e5, temperature_c=20.0))
+    assert h.tick(13.0, {Source.BARO: 12.9}) == []
+    assert [n.event for n in h.tick(15.5, {Source.BARO: 12.9})] == ["baro lost"]  # then the messages stop
+    assert [n.event for n in h.tick(16.0, {Source.BARO: 15.9})] == ["baro back"]
+
+
+def test_the_decoder_hears_repeated_readings() -> None:
+    from quadlocd.pipeline.decode import DecoderSettings, RecordingDecoder
+    from quadlocd.protocols.mavlink import build_scaled_pressure, new_mav
+
+    decoder = RecordingDecoder(DecoderSettings())
+    mav = new_mav(1, 1)
+    for k in range(3):
+        msg = build_scaled_pressure(1000 + 20 * k, 95000.0, 25.0)
+        msg.pack(mav)
+        events = decoder.feed(100.0 + 0.02 * k, msg)
+        assert len(events) == (1 if k == 0 else 0)
+    assert decoder.heard[Source.BARO] == 100.04
+    assert decoder.counters.duplicates[Source.BARO] == 2
+
+
 def test_magnetometer_disturbed_when_most_headings_are_refused_and_usable_again() -> None:
     h = HealthMonitor({Source.MAG}, 2.0)
     out = []
