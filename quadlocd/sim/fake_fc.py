@@ -16,6 +16,10 @@ What the daemon sends is kept for checks (:attr:`FakeFlightController.vision`,
 EKF's rule is applied too: a vision message less than 20 ms after the previous one is counted
 in ``too_close`` (ArduPilot would drop it). ``link_loss`` windows (s from the flight start)
 silence the link both ways.
+
+It also speaks the parameter protocol (:attr:`FakeFlightController.params`, an ArduPilot-like table whose
+saved values survive its reboots), and ``stream_caps_hz`` (message name -> highest rate) makes it
+under-deliver a stream, as a link short of bandwidth does.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from quadlocd.io.clock import ScaledClock
 from quadlocd.protocols import mavlink
+from quadlocd.sim.fake_params import FakeParameters
 from quadlocd.sim.recording import (
     FC_ATTITUDE,
     FC_BARO,
@@ -90,7 +95,8 @@ class FakeFlightController:
 
     def __init__(self, flight: Flight, daemon_port: int, *, t_end_s: float | None = None,
                  signing_key: bytes | None = None, link_loss: list[tuple[float, float]] | None = None,
-                 drop_origin_replies: int = 0, tcp: bool = False) -> None:
+                 drop_origin_replies: int = 0, tcp: bool = False, params: FakeParameters | None = None,
+                 stream_caps_hz: dict[str, float] | None = None) -> None:
         self.flight = flight
         self.clock: ScaledClock | None = None
         self.daemon_port = daemon_port
@@ -103,6 +109,9 @@ class FakeFlightController:
         self.log = FcLog()
         self.origin: tuple[int, int, int] | None = None
         self.message_intervals: dict[int, float] = {}
+        self.params = params if params is not None else FakeParameters()
+        self.stream_caps_hz = stream_caps_hz or {}
+        """Message name -> highest rate sent, Hz (the rest of that stream is dropped)."""
         self._start_unix = flight.scenario.timing.start_unix_s
         self._boot = FcClockModel(flight.scenario)
         self._reboots = sorted(r.at_s for r in flight.scenario.faults.fc_reboots)
@@ -162,6 +171,7 @@ class FakeFlightController:
                 lambda: _Protocol(self), local_addr=("127.0.0.1", 0), remote_addr=("127.0.0.1", self.daemon_port))
         sends, packets, names = self._sends, self._packets, self._names
         next_reboot = 0
+        last_sent: dict[str, float] = {}  # message name -> flight time of its last send
         back_at: float | None = None  # flight time a TCP FC listens again after its reboot
         k = 0
         try:
@@ -172,6 +182,7 @@ class FakeFlightController:
                     next_reboot += 1
                     self.origin = None
                     self.message_intervals.clear()
+                    self.params.reboot()
                     self.log.reboots += 1
                     if self.tcp:  # SITL closes its sockets, and listens again once booted
                         self._close_tcp()
@@ -180,7 +191,7 @@ class FakeFlightController:
                     back_at = None
                     await self._listen()
                 while k < len(sends) and sends[k][0] <= now:
-                    if not self._silent(sends[k][0]):
+                    if not self._silent(sends[k][0]) and self._within_cap(names[k], sends[k][0], last_sent):
                         self.log.sent[names[k]] += 1
                         self._sendto(packets[k])
                     k += 1
@@ -191,6 +202,15 @@ class FakeFlightController:
             if self._transport is not None:
                 self._transport.close()
                 self._transport = None
+
+    def _within_cap(self, name: str, t: float, last_sent: dict[str, float]) -> bool:
+        """Whether a ``name`` message due at flight time ``t`` (s) stays within its cap (and count it sent)."""
+        cap = self.stream_caps_hz.get(name)
+        last = last_sent.get(name)
+        if cap is not None and last is not None and t - last < 1.0 / cap:
+            return False
+        last_sent[name] = t
+        return True
 
     async def _listen(self) -> None:
         """Serve the daemon's TCP connection on 127.0.0.1:``daemon_port`` (one client, as SITL's SERIALn)."""
@@ -260,7 +280,10 @@ class FakeFlightController:
     def _handle(self, t: float, msg: Any) -> None:
         name = msg.get_type()
         log = self.log
-        if name == "HEARTBEAT":
+        if name.startswith("PARAM_"):
+            for reply in self.params.handle(msg):
+                self._send(reply)
+        elif name == "HEARTBEAT":
             log.heartbeats += 1
         elif name == "TIMESYNC" and msg.tc1 == 0:
             log.timesync_answered += 1
