@@ -42,6 +42,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return asyncio.run(daemon_main(cfg, os.environ.get(SIM_CLOCK_ENV)))
 
 
+def _cmd_doctor(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from quadlocd.config import load_config
+    from quadlocd.doctor.command import run_doctor
+    from quadlocd.logsetup import setup_logging
+
+    cfg = load_config(args.config)
+    setup_logging("error", cfg.logging.format)  # stdout is the report; the link's own log lines are not
+    return asyncio.run(run_doctor(cfg, args.duration, args.fc_serial, args.fix, args.json))
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     import asyncio
 
@@ -109,6 +121,18 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="the daemon: live fusion from the configured devices to the flight controller")
     p.add_argument("--config", required=True, help="TOML config file (see configs/default.toml)")
     p.set_defaults(handler=_cmd_run)
+
+    p = sub.add_parser("doctor", help="check the flight controller's set-up for quadlocd (parameters, streams, "
+                       "origin, time, external navigation); exit 1 if a check fails")
+    p.add_argument("--config", required=True, help="TOML config file: its [mavlink] link is the one checked")
+    p.add_argument("--duration", type=float, default=15.0, metavar="S",
+                   help="seconds to observe the streams, after reading the parameters (15)")
+    p.add_argument("--fc-serial", type=int, metavar="N",
+                   help="the FC's SERIALn this link is on (2 for TELEM2), for the SERIALn_* checks")
+    p.add_argument("--fix", action="store_true",
+                   help="set the wrong parameters (PARAM_SET, each confirmed); nothing is changed without it")
+    p.add_argument("--json", action="store_true", help="print the results as one JSON object on stdout")
+    p.set_defaults(handler=_cmd_doctor)
 
     p = sub.add_parser("demo", help="the daemon against the built-in simulated vehicle, with an accuracy summary")
     p.add_argument("--duration", type=float, default=120.0, metavar="S", help="seconds of flight (120)")
