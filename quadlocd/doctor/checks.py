@@ -83,7 +83,8 @@ def _explain(stream: StreamStats, achieved: float, obs: Observation, requested: 
     return (f"ArduPilot's scheduler: streams go out from the main loop (SCHED_LOOP_RATE {shown(loop_hz)} Hz) in "
             f"whole-ms intervals ({interval_ms} ms here), one rate bucket at a time within the loop's time budget "
             f"(GCS update_send); a late loop (a busy FC, SITL on a loaded host) sends a bucket late and the "
-            f"schedule restarts from then, so the rate falls short; nothing to set on the FC")
+            f"schedule restarts from then; and every stream goes 4x slower while the FC sends a parameter list, "
+            f"mission or FTP on this link (a ground station sharing it)")
 
 
 def stream_checks(obs: Observation, requested: Mapping[int, float]) -> list[Result]:

@@ -113,7 +113,7 @@ class BenchFlightController:
         """Serve until cancelled."""
         loop = asyncio.get_running_loop()
         transport, _ = await loop.create_datagram_endpoint(
-            lambda: _Protocol(self.received), local_addr=("127.0.0.1", 0), remote_addr=("127.0.0.1", self.peer_port))
+            lambda: _Protocol(self.received), local_addr=("127.0.0.1", 0))  # unconnected: hears every sender
         self._transport = transport
         self.address = transport.get_extra_info("sockname")
         next_heartbeat = 0.0
@@ -164,9 +164,12 @@ class BenchFlightController:
         self.sent[msg.get_type()] = self.sent.get(msg.get_type(), 0) + 1
         packet: bytes = msg.pack(self._mav)
         self._mav.seq = (self._mav.seq + 1) % 256
+        self._sendto(packet)
+
+    def _sendto(self, packet: bytes) -> None:
         if self._transport is not None:
             with contextlib.suppress(OSError):  # the peer's port may be closed: UDP drops it
-                self._transport.sendto(packet)
+                self._transport.sendto(packet, ("127.0.0.1", self.peer_port))
 
     # -- receiving -------------------------------------------------------------------------------
 
@@ -195,7 +198,7 @@ class BenchFlightController:
         elif kind == "VISION_POSITION_ESTIMATE":
             self.vision.append(msg)
             self._last_vision = (time.monotonic(), msg)
-            self._send(msg)  # routed to the other link, source ids kept
+            self._sendto(bytes(msg.get_msgbuf()))  # routed to the other link as received
             if self.using_extnav() and not self._said_using:
                 self._said_using = True
                 self._send(mavlink.build_statustext(mavlink2.MAV_SEVERITY_INFO, USING_EXTNAV_TEXT)[0])
