@@ -29,7 +29,7 @@ import contextlib
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -250,11 +250,13 @@ class FakeFlightController:
 
     def _sendto(self, packet: bytes) -> None:
         transport = self._transport
-        if isinstance(transport, asyncio.DatagramTransport):
+        if transport is None or transport.is_closing():
+            return
+        if self.tcp:
+            cast(asyncio.WriteTransport, transport).write(packet)
+        else:  # (selector UDP transports are not DatagramTransport instances on Python 3.11)
             with contextlib.suppress(OSError):  # the daemon's port may be closed (restart): UDP drops it
-                transport.sendto(packet)
-        elif isinstance(transport, asyncio.WriteTransport) and not transport.is_closing():
-            transport.write(packet)
+                cast(asyncio.DatagramTransport, transport).sendto(packet)
 
     def _send(self, msg: Any) -> None:
         """A reply, packed now by the reply packer."""

@@ -87,7 +87,11 @@ def test_serial_checks_need_the_port_and_a_serial_link_must_match_the_config_bau
     assert baud.status == "FAIL" and baud.set_param == ("SERIAL2_BAUD", 921)
     budget = _obs(SERIAL2_BAUD=57)  # a network link: only the stream budget counts
     (_, baud) = rules.serial_port(budget, REQUESTED, 57600)
-    assert baud.status == "FAIL" and "5760 B/s, the requested streams need 5924 B/s" in baud.found
+    # 12 B of MAVLink 2 framing + the whole payload, extensions included: RAW_IMU 29 B at 100 Hz, SCALED_PRESSURE
+    # 16 B at 50 Hz, ATTITUDE 28 B at 10 Hz, SYSTEM_TIME 12 B at 1 Hz, EXTENDED_SYS_STATE 2 B at 2 Hz
+    need = 41 * 100 + 28 * 50 + 40 * 10 + 24 * 1 + 14 * 2
+    assert need == 5952
+    assert baud.status == "FAIL" and f"5760 B/s, the requested streams need {need} B/s" in baud.found
 
 
 def test_viso_delay_is_judged_against_the_measured_round_trip():
