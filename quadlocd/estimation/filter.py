@@ -775,7 +775,7 @@ class Estimator:
         v_meas = np.array([v_f if bucket else 0.0, 0.0, 0.0])
         m = self._velocity_measurement(v_meas, np.array([sigma_f, sigma_lat, sigma_v]))
         self._learn_flow(v_f_raw, c_nb, roll, pitch, t)
-        rows = self._checked_zeros(t, rows, m)
+        rows = self._checked_zeros(t, rows, m, aided)
         if not rows:
             return []
         m = m.select(rows)
@@ -794,14 +794,14 @@ class Estimator:
         return Measurement(np.concatenate([forward.z, zeros.z]), np.vstack([forward.H, zeros.H]),
                            np.diag(np.square(sigmas)))
 
-    def _checked_zeros(self, t: float, rows: list[int], m: Measurement) -> list[int]:
+    def _checked_zeros(self, t: float, rows: list[int], m: Measurement, aided: bool) -> list[int]:
         """``rows`` less the zeros that do not hold now (:mod:`nhc_check`); the noise of those that do in ``m``."""
         kept = []
         for row in rows:
             if row == 0:
                 kept.append(row)
                 continue
-            sigma = self._nhc.sigma(t, row, math.sqrt(float(m.R[row, row])), float(m.z[row]))
+            sigma = self._nhc.sigma(t, row, math.sqrt(float(m.R[row, row])), float(m.z[row]), aided=aided)
             if sigma is None:
                 self.counters.nhc_skipped["lateral" if row == 1 else "vertical"] += 1
                 continue

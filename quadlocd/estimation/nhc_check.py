@@ -16,10 +16,16 @@ flight it made the filter worse than plain multilateration (issue #15). The rule
   was seen, or the filter was never position-aided (the paper's dead-reckoning strategies
   start from one fix and rely on the zeros). The learned RMS is at most
   :data:`MAX_DEPARTURE_MPS`: a strafing or climbing flight turns that zero off.
-- **Fuse a zero only in steady flight**: no turn of the nose faster than :data:`TURN_RATE_RADPS`
-  within :data:`SETTLE_S`. At a GUIDED corner ArduCopter turns the nose to the next waypoint
-  first, and its position controller turns the velocity after it within ~1-2 s; meanwhile the
-  sideways velocity is real. (The learned figures leave turns out too.)
+- **While aided, fuse the lateral zero only in steady flight**: no turn of the nose faster than
+  :data:`TURN_RATE_RADPS` within :data:`SETTLE_S`. At a GUIDED corner ArduCopter turns the nose
+  to the next waypoint first, and its position controller turns the velocity after it within
+  ~1-2 s; meanwhile the sideways velocity is real, and the zero (there to make a grossly wrong
+  heading observable) pulled 0.2 m/s of it out against the ranges, which the outage starting
+  there then carried: 1.5 m after 3 s instead of 0.4 m (ArduCopter SITL, replayed). In dead
+  reckoning (with a forward speed: see the estimator) the zeros stay on in turns: the
+  simulator's coordinated turns, nose and velocity turning together, satisfy them, and there
+  suspending them cost 0.96 -> 1.62 m after a 10 s outage. The learned figures leave turns
+  out.
 - **Fuse a zero only while the state agrees with it.** Its innovation must be within
   :data:`AGREE_SIGMA` of the zero's own noise, the state's uncertainty not counted. The INS
   drifts off a zero slowly, tenths of m/s over seconds, and the zero at 10 Hz keeps it there;
@@ -95,10 +101,11 @@ class NhcCheck:
         """The learned RMS body speed along ``axis`` (m/s), None before :data:`LEARN_MIN_S` of it."""
         return math.sqrt(float(self._ms[:, axis].max())) if self._learned_s >= LEARN_MIN_S else None
 
-    def sigma(self, t: float, axis: int, configured_mps: float, innovation_mps: float) -> float | None:
+    def sigma(self, t: float, axis: int, configured_mps: float, innovation_mps: float, *,
+              aided: bool) -> float | None:
         """The noise (m/s) to fuse the zero of ``axis`` with at ``t``, given its ``innovation_mps`` (the predicted
-        speed along the axis), or None: do not fuse it."""
-        if not self.steady(t):
+        speed along the axis) and whether fixes are being fused, or None: do not fuse it."""
+        if aided and not self.steady(t):
             return None
         learned = self.departure_mps(axis)
         if learned is None:

@@ -2,7 +2,8 @@
 
 Unlike :class:`~quadlocd.sim.fake_fc.FakeFlightController`, which streams a simulated flight at the
 scenario's rates, this one streams what it is asked for: each of RAW_IMU, SCALED_PRESSURE, ATTITUDE,
-SYSTEM_TIME, EKF_STATUS_REPORT and LOCAL_POSITION_NED at the interval a SET_MESSAGE_INTERVAL set (none
+SYSTEM_TIME, EXTENDED_SYS_STATE (on the ground), EKF_STATUS_REPORT and LOCAL_POSITION_NED at the
+interval a SET_MESSAGE_INTERVAL set (none
 before, as Copter with its SRn_* rates at 0), from a 400 Hz loop as ArduPilot's scheduler sends them, a
 HEARTBEAT at 1 Hz. Over UDP on 127.0.0.1 to a ``udpin`` port, in real MAVLink 2 bytes. Like ArduPilot it:
 
@@ -31,6 +32,7 @@ from typing import Any, Final
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from quadlocd.core.events import LandedState
 from quadlocd.protocols import mavlink
 from quadlocd.sim.fake_params import FakeParameters
 
@@ -152,6 +154,8 @@ class BenchFlightController:
             return mavlink.build_attitude(ms, 0.0, 0.0, 0.0, (0.0, 0.0, 0.0))
         if msg_id == mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME:
             return mavlink.build_system_time(0, ms)
+        if msg_id == mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            return mavlink.build_extended_sys_state(LandedState.ON_GROUND)
         using = self.using_extnav()
         if msg_id == mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
             return mavlink2.MAVLink_ekf_status_report_message(_USING_FLAGS if using else _IDLE_FLAGS,

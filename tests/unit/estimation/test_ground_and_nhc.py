@@ -71,35 +71,36 @@ def _learn(c: NhcCheck, v_s: tuple[float, float, float], seconds: float, t0: flo
 
 def test_zeros_before_any_aiding_are_the_papers() -> None:
     c = NhcCheck()
-    assert c.sigma(1e4, 1, 0.1, 0.05) == 0.1 and c.sigma(1e4, 2, 0.2, -0.1) == 0.2
+    assert c.sigma(1e4, 1, 0.1, 0.05, aided=True) == 0.1 and c.sigma(1e4, 2, 0.2, -0.1, aided=True) == 0.2
 
 
 def test_a_strafing_flight_turns_the_lateral_zero_off_and_keeps_the_vertical() -> None:
     c = NhcCheck()
     t = _learn(c, (0.2, 0.6, 0.02), LEARN_MIN_S - 1.0)
-    assert c.sigma(1e4, 1, 0.1, 0.0) is None  # aided, but not learned long enough: no zero
+    assert c.sigma(1e4, 1, 0.1, 0.0, aided=True) is None  # aided, but not learned long enough: no zero
     t = _learn(c, (0.2, 0.6, 0.02), 2.0, t)
     lateral = c.departure_mps(1)
     assert lateral is not None and lateral == pytest.approx(0.6, rel=1e-6)
-    assert lateral > MAX_DEPARTURE_MPS and c.sigma(1e4, 1, 0.1, 0.0) is None
-    assert c.sigma(1e4, 2, 0.1, 0.0) == 0.1  # 0.02 m/s learned: the configured sigma
+    assert lateral > MAX_DEPARTURE_MPS and c.sigma(1e4, 1, 0.1, 0.0, aided=True) is None
+    assert c.sigma(1e4, 2, 0.1, 0.0, aided=True) == 0.1  # 0.02 m/s learned: the configured sigma
     t = _learn(c, (0.2, 0.6, 0.02), 52.0, t)  # a minute of strafing in all
     c.learn(t, np.array([5.0, 5.0, 5.0]), aided=False)  # an outage: nothing is learned
     t = _learn(c, (1.0, 0.0, 0.2), 3 * WINDOW_S, t + 10.0)  # then nose first, climbing a little
     # the recent window has forgotten the strafe, the long memory has not
-    assert c.sigma(1e4, 1, 0.1, 0.0) is None
-    assert c.sigma(1e4, 2, 0.1, 0.0) == pytest.approx(0.2, rel=0.05)  # the noise follows what was seen
+    assert c.sigma(1e4, 1, 0.1, 0.0, aided=True) is None
+    assert c.sigma(1e4, 2, 0.1, 0.0, aided=True) == pytest.approx(0.2, rel=0.05)  # the noise follows what was seen
     _learn(c, (1.0, 0.0, 0.2), 3 * MEMORY_S, t)
-    assert c.sigma(1e4, 1, 0.1, 0.0) == pytest.approx(0.1)
+    assert c.sigma(1e4, 1, 0.1, 0.0, aided=True) == pytest.approx(0.1)
 
 
 def test_a_turn_of_the_nose_suspends_both_zeros_until_the_velocity_follows() -> None:
     c = NhcCheck()
     t = _learn(c, (1.0, 0.0, 0.0), 10.0)
     c.rate(t, 1.5 * TURN_RATE_RADPS)  # a GUIDED corner: the nose first
-    assert c.sigma(t + SETTLE_S - 0.1, 1, 0.1, 0.0) is None and c.sigma(t + SETTLE_S - 0.1, 2, 0.1, 0.0) is None
+    assert c.sigma(t + SETTLE_S - 0.1, 1, 0.1, 0.0, aided=True) is None
+    assert c.sigma(t + SETTLE_S - 0.1, 1, 0.1, 0.0, aided=False) == 0.1  # dead reckoning beside a flow speed
     c.rate(t + 0.5, 0.5 * TURN_RATE_RADPS)
-    assert c.sigma(t + SETTLE_S, 1, 0.1, 0.0) == 0.1
+    assert c.sigma(t + SETTLE_S, 1, 0.1, 0.0, aided=True) == 0.1
     before = c.departure_mps(1)
     c.learn(t + 1.0, np.array([0.0, 2.0, 0.0]), aided=True)  # the corner's sideways speed is not learned
     assert c.departure_mps(1) == before
@@ -110,9 +111,9 @@ def test_a_zero_the_state_disagrees_with_is_not_fused() -> None:
     sideways speed, far beyond the zero's own noise (the ordinary gate adds the state's variance)."""
     c = NhcCheck()
     _learn(c, (1.5, 0.05, 0.02), 20.0)
-    assert c.sigma(1e4, 1, 0.2, -0.9 * AGREE_SIGMA * 0.2) == 0.2
-    assert c.sigma(1e4, 1, 0.2, -2.2) is None
-    assert c.sigma(1e4, 1, 0.2, 1.1 * AGREE_SIGMA * 0.2) is None
+    assert c.sigma(1e4, 1, 0.2, -0.9 * AGREE_SIGMA * 0.2, aided=True) == 0.2
+    assert c.sigma(1e4, 1, 0.2, -2.2, aided=True) is None
+    assert c.sigma(1e4, 1, 0.2, 1.1 * AGREE_SIGMA * 0.2, aided=True) is None
 
 
 def test_no_zero_velocity_update_in_a_quiet_hover() -> None:
