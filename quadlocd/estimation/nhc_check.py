@@ -26,6 +26,11 @@ flight it made the filter worse than plain multilateration (issue #15). The rule
   simulator's coordinated turns, nose and velocity turning together, satisfy them, and there
   suspending them cost 0.96 -> 1.62 m after a 10 s outage. The learned figures leave turns
   out.
+- **The vertical zero only with the lateral one.** Both describe nose-first, level flight; a
+  vehicle that strafes also rolls, climbs and stops sideways. On a simulated flight of nose-first
+  laps and strafed boxes the vertical zero alone, fused through a strafe, ended a 10 s outage
+  5.4 m off (1.9 m with neither, as without any zero). On a flight that only strafes it helped
+  in one outage of three (0.07 against 3.2 m): a gain that cannot be relied on.
 - **Fuse a zero only while the state agrees with it.** Its innovation must be within
   :data:`AGREE_SIGMA` of the zero's own noise, the state's uncertainty not counted. The INS
   drifts off a zero slowly, tenths of m/s over seconds, and the zero at 10 Hz keeps it there;
@@ -112,7 +117,7 @@ class NhcCheck:
             if self.ever_aided:
                 return None
             sigma = configured_mps
-        elif learned > MAX_DEPARTURE_MPS:
+        elif learned > MAX_DEPARTURE_MPS or (axis == 2 and (self.departure_mps(1) or 0.0) > MAX_DEPARTURE_MPS):
             return None
         else:
             sigma = max(configured_mps, learned)

@@ -74,7 +74,7 @@ def test_zeros_before_any_aiding_are_the_papers() -> None:
     assert c.sigma(1e4, 1, 0.1, 0.05, aided=True) == 0.1 and c.sigma(1e4, 2, 0.2, -0.1, aided=True) == 0.2
 
 
-def test_a_strafing_flight_turns_the_lateral_zero_off_and_keeps_the_vertical() -> None:
+def test_a_strafing_flight_turns_both_zeros_off_until_it_is_long_forgotten() -> None:
     c = NhcCheck()
     t = _learn(c, (0.2, 0.6, 0.02), LEARN_MIN_S - 1.0)
     assert c.sigma(1e4, 1, 0.1, 0.0, aided=True) is None  # aided, but not learned long enough: no zero
@@ -82,15 +82,16 @@ def test_a_strafing_flight_turns_the_lateral_zero_off_and_keeps_the_vertical() -
     lateral = c.departure_mps(1)
     assert lateral is not None and lateral == pytest.approx(0.6, rel=1e-6)
     assert lateral > MAX_DEPARTURE_MPS and c.sigma(1e4, 1, 0.1, 0.0, aided=True) is None
-    assert c.sigma(1e4, 2, 0.1, 0.0, aided=True) == 0.1  # 0.02 m/s learned: the configured sigma
+    assert c.sigma(1e4, 2, 0.1, 0.0, aided=True) is None  # 0.02 m/s learned, but it goes with the lateral zero
     t = _learn(c, (0.2, 0.6, 0.02), 52.0, t)  # a minute of strafing in all
     c.learn(t, np.array([5.0, 5.0, 5.0]), aided=False)  # an outage: nothing is learned
     t = _learn(c, (1.0, 0.0, 0.2), 3 * WINDOW_S, t + 10.0)  # then nose first, climbing a little
     # the recent window has forgotten the strafe, the long memory has not
     assert c.sigma(1e4, 1, 0.1, 0.0, aided=True) is None
-    assert c.sigma(1e4, 2, 0.1, 0.0, aided=True) == pytest.approx(0.2, rel=0.05)  # the noise follows what was seen
+    assert c.sigma(1e4, 2, 0.1, 0.0, aided=True) is None
     _learn(c, (1.0, 0.0, 0.2), 3 * MEMORY_S, t)
     assert c.sigma(1e4, 1, 0.1, 0.0, aided=True) == pytest.approx(0.1)
+    assert c.sigma(1e4, 2, 0.1, 0.0, aided=True) == pytest.approx(0.2, rel=0.05)  # the noise follows what was seen
 
 
 def test_a_turn_of_the_nose_suspends_both_zeros_until_the_velocity_follows() -> None:
