@@ -39,7 +39,8 @@ When to fuse (this module) is kept apart from how (``measurements``, ``kalman``)
   beacons at one height see height poorly near their plane; the barometer does not.
 - **ZUPT/ZARU** while still and known to be on the ground (:mod:`ground`: the FC's land detector or
   armed state, or before the first take-off; never in flight), every strategy.
-- **Without a flow reading, no zeros in dead reckoning** (flow disabled, dead, or silent in the interval):
+- **Without a flow reading, no zeros in dead reckoning** (flow disabled, dead, stuck -- 20 identical
+  readings in a row while moving -- or silent in the interval):
   the forward velocity is then unobserved, the zeros hold only the other two components, and a zero the
   flight violates (a GUIDED corner, ArduPilot's cross-track corrections with the nose on the waypoint)
   removes real velocity with nothing to show it. Replayed from ArduCopter SITL in the loop, 6 s into an
@@ -110,6 +111,10 @@ Output = NavSolution | AidStatus
 _ZUPT_PERIOD_S = 0.1
 _FLOW_MAX_AGE_S = 0.25
 _MIN_RANGES = 3
+_FLOW_STUCK_READS = 20
+"""Identical flow readings in a row that mark the sensor as stuck while the vehicle moves (0.2 s at 100 Hz)."""
+_FLOW_STUCK_SPEED_MPS = 0.3
+"""Estimated speed above which a repeating flow reading is a stuck sensor (at rest it may repeat), m/s."""
 _FRESH_FIX_S = 0.2
 """A position fused this recently counts as aided for the velocity update's zeros, s."""
 _EXTRAPOLATE_MAX_S = 0.05
@@ -244,6 +249,8 @@ class Estimator:
         self._next_zupt_t = -math.inf
         self._next_position_t = -math.inf
         self._flow_bucket: list[tuple[float, float]] = []
+        self._flow_last = math.nan
+        self._flow_repeats = 0
         self._last_position_t = -math.inf
         self._first_rejection_t: float | None = None
         self._aligning_since: float | None = None
@@ -301,8 +308,15 @@ class Estimator:
         return []
 
     def _flow(self, ev: FlowEvent) -> list[Output]:
-        if self.p.flow_enabled and math.isfinite(ev.flow_slm):
-            self._flow_bucket.append((ev.t, ev.flow_slm * self.p.mps_per_slm))
+        if not (self.p.flow_enabled and math.isfinite(ev.flow_slm)):
+            return []
+        self._flow_repeats = self._flow_repeats + 1 if ev.flow_slm == self._flow_last else 0
+        self._flow_last = ev.flow_slm
+        if self._flow_repeats >= _FLOW_STUCK_READS and float(np.linalg.norm(self.state.v_n)) > _FLOW_STUCK_SPEED_MPS:
+            # A stuck sensor: a moving vehicle's flow reading never repeats to the bit (turbulence, 0.5 % noise).
+            self.counters.rejected["flow_stuck"] += 1
+            return []
+        self._flow_bucket.append((ev.t, ev.flow_slm * self.p.mps_per_slm))
         return []
 
     # ------------------------------------------------------------------ alignment
