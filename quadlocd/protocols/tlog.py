@@ -383,6 +383,10 @@ class TlogReader:
             yield q
             p = q + 1
 
+    def _junk_to_end(self, pos: int) -> bool:
+        """Whether no record candidate (a MAVLink magic byte after 8 bytes) starts from ``pos`` to the end."""
+        return next(self._candidates(pos, None), None) is None
+
     def _confirmed_later(self, start: int, pos: int, t_usec: int) -> bool:
         """Whether a CRC-checked record stamped within the window of ``t_usec`` starts between ``pos`` (the
         end of a candidate that began at ``start``) and one maximal record after ``start``: garbage may
@@ -399,13 +403,16 @@ class TlogReader:
         resynchronise on, or None if there is none.
 
         The candidate's CRC must check and the next record must start right after it (or, once a
-        record has been accepted, the file may end there), or a later CRC-checked record confirm it
-        (:meth:`_confirmed_later`; the only way for a candidate outside the time window).
+        record has been accepted, the file may end there, or hold only junk in which no record could
+        start), or a later CRC-checked record confirm it (:meth:`_confirmed_later`; the only way for a
+        candidate outside the time window).
         """
         for q in self._candidates(pos + 1, end):
             kind, total, t_usec = self._classify(q)
             if kind is _Kind.OK and self._followed_plausibly(q + total, t_usec, self._last_t is not None):
                 return q
+            if kind is _Kind.OK and self._last_t is not None and self._junk_to_end(q + total):
+                return q  # the last record, with junk after it in which no record could start
             if (kind is _Kind.OK or kind is _Kind.JUMP) and self._confirmed_later(q, q + total, t_usec):
                 return q
         return None

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -381,6 +381,8 @@ def test_input_errors(tmp_path: Path) -> None:
     cut=st.integers(0, 400),
     chunk_size=st.sampled_from([1, 700, 4096]),
 )
+# found by hypothesis in session 6: a byte of junk before the last record and zeros after it lost that record
+@example(inserts=[(15, b"\x00"), (16, b"\x00" * 11)], flips=[], cut=0, chunk_size=1)
 def test_damage_never_raises_undocumented(
     tmp_path_factory: pytest.TempPathFactory,
     inserts: list[tuple[int, bytes]],
