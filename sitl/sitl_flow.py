@@ -16,21 +16,17 @@ fails every transfer with EIO, from the fault's start to the end of the run.
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import errno
 import math
-import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Final, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from smbus2 import i2c_msg
 
-from quadlocd.protocols.sfm3000 import encode_measurement
-from quadlocd.sim.fake_devices import SERIAL_NUMBER
+from quadlocd.sim.fake_devices import Sfm3000Emulator
 from quadlocd.sim.sensors.flow import FlowModel, simulate_flow
 from quadlocd.sim.truth import Truth
 
@@ -40,7 +36,6 @@ SITL_FLOW_MODEL: Final = dataclasses.replace(FlowModel(), turbulence_sigma_mps=0
 """The project's flow model (tube along body x, s_f 1.1, b_f 0.05 m/s, ...) without duct turbulence."""
 GRAVITY_MPS2: Final = 9.80665
 """Standard gravity, m/s^2 (the model scales the rotor wash by sqrt(|f_b| / g))."""
-_I2C_M_RD: Final = 0x0001
 _READ_DT_S: Final = 0.01
 """Grid spacing of the one-instant truth, s (any value: the model's turbulence is off)."""
 
@@ -89,7 +84,7 @@ def flow_config(model: FlowModel) -> dict[str, Any]:
             "bias_mps": round(model.bias_mps + model.offset_slm * model.mps_per_slm, 6)}
 
 
-class LiveSfm3000Bus:
+class LiveSfm3000Bus(Sfm3000Emulator):
     """An I2C bus with a simulated SFM3000 at ``address``, fed with :attr:`latest` (module docstring).
 
     Transfers run in the daemon's I2C worker thread; :attr:`latest` is replaced whole by the
@@ -98,16 +93,11 @@ class LiveSfm3000Bus:
 
     def __init__(self, wind_n: Vec, rng: np.random.Generator, *, model: FlowModel = SITL_FLOW_MODEL,
                  address: int = 0x40) -> None:
+        super().__init__(address)
         self.wind_n = wind_n
         self.model = model
-        self.address = address
         self.latest: FlowTruth | None = None
-        self.reads = 0
-        self.errors = 0
         self._rng = rng
-        self._lock = threading.Lock()
-        self._pointer = "none"
-        self._first_pending = False
         self._last_raw: int | None = None
         self._fault: tuple[FaultKind, float] | None = None
 
@@ -125,39 +115,13 @@ class LiveSfm3000Bus:
         """The daemon's ``bus_factory``."""
         return self
 
-    def i2c_rdwr(self, *msgs: i2c_msg) -> None:
-        with self._lock:
-            for m in msgs:
-                self._transfer(m)
+    def _bus_error(self) -> bool:
+        return self.fault_now() == "dead"
 
-    def close(self) -> None:
-        """Nothing to release."""
-
-    def _transfer(self, m: i2c_msg) -> None:
-        fault = self.fault_now()
-        if fault == "dead":
-            self.errors += 1
-            raise OSError(errno.EIO, "Input/output error")
-        if m.addr != self.address:
-            raise OSError(errno.EREMOTEIO, "Remote I/O error")
-        if not m.flags & _I2C_M_RD:
-            command = int.from_bytes(bytes(m), "big")
-            self._pointer = {0x1000: "flow", 0x31AE: "serial"}.get(command, "none")
-            self._first_pending = command == 0x1000
-            return
-        if self._pointer == "serial" and m.len == 6:
-            data = encode_measurement(SERIAL_NUMBER >> 16) + encode_measurement(SERIAL_NUMBER & 0xFFFF)
-        elif self._pointer == "flow" and m.len == 3 and self._first_pending:
-            self._first_pending = False
-            data = b"\xff\xff\xff"  # the first read after a start is invalid
-        elif self._pointer == "flow" and m.len == 3:
-            state = self.latest
-            if state is None:
-                raise OSError(errno.EREMOTEIO, "Remote I/O error")  # no truth yet: no new result (NACK)
-            if fault != "stuck" or self._last_raw is None:
-                self._last_raw = flow_raw(state, self.wind_n, self.model, self._rng)
-            data = encode_measurement(self._last_raw)
-            self.reads += 1
-        else:
-            raise OSError(errno.EREMOTEIO, "Remote I/O error")
-        ctypes.memmove(m.buf, data, m.len)
+    def _measurement(self) -> int:
+        state = self.latest
+        if state is None:
+            raise OSError(errno.EREMOTEIO, "Remote I/O error")  # no truth yet: no new result (NACK)
+        if self.fault_now() != "stuck" or self._last_raw is None:
+            self._last_raw = flow_raw(state, self.wind_n, self.model, self._rng)
+        return self._last_raw

@@ -112,34 +112,21 @@ class FakeHedgehog:
         self.bytes_dropped += len(chunk) - n
 
 
-class FakeSfm3000Bus:
-    """An I2C bus with a simulated SFM3000 at ``address`` (module docstring); thread-safe."""
+class Sfm3000Emulator:
+    """The SFM3000's side of I2C transfers at ``address``, thread-safe: the start-measurement (0x1000) and
+    read-serial-number (0x31AE) commands, the invalid first read after a start, NACKs for anything else.
 
-    def __init__(self, flow_t: np.ndarray, flow_raw: np.ndarray, clock: ScaledClock, start_unix_s: float, *,
-                 address: int = 0x40, error_windows: list[tuple[float, float]] | None = None) -> None:
-        self.flow_t = flow_t
-        self.flow_raw = flow_raw
-        self.clock = clock
-        self.start_unix_s = start_unix_s
+    Subclasses say where each measurement comes from (:meth:`_measurement`, raw 16-bit; raise OSError for a
+    NACK) and when the bus fails (:meth:`_bus_error`: every transfer then raises EIO, counted in ``errors``).
+    """
+
+    def __init__(self, address: int) -> None:
         self.address = address
-        self.error_windows = error_windows or []
         self.reads = 0
         self.errors = 0
-        self.opens = 0
         self._lock = threading.Lock()
         self._pointer = "none"
         self._first_pending = False
-
-    def open(self) -> FakeSfm3000Bus:
-        """The bus factory: counts opens; fails like a missing adapter inside an error window."""
-        if self._failing():
-            raise FileNotFoundError(errno.ENOENT, "No such file or directory", "/dev/i2c-1")
-        self.opens += 1
-        return self
-
-    def _failing(self) -> bool:
-        t = self.clock() - self.start_unix_s
-        return any(a <= t < b for a, b in self.error_windows)
 
     def i2c_rdwr(self, *msgs: i2c_msg) -> None:
         with self._lock:
@@ -149,8 +136,14 @@ class FakeSfm3000Bus:
     def close(self) -> None:
         """Nothing to release."""
 
+    def _bus_error(self) -> bool:
+        return False
+
+    def _measurement(self) -> int:
+        raise NotImplementedError
+
     def _transfer(self, m: i2c_msg) -> None:
-        if self._failing():
+        if self._bus_error():
             self.errors += 1
             raise OSError(errno.EIO, "Input/output error")
         if m.addr != self.address:
@@ -171,10 +164,39 @@ class FakeSfm3000Bus:
                 self._first_pending = False
                 data = b"\xff\xff\xff"  # the first read after a start is invalid
             else:
-                t = self.clock() - self.start_unix_s
-                k = max(int(np.searchsorted(self.flow_t, t, side="right")) - 1, 0)
-                data = encode_measurement(int(self.flow_raw[k]))
+                data = encode_measurement(self._measurement())
                 self.reads += 1
         else:
             raise OSError(errno.EREMOTEIO, "Remote I/O error")
         ctypes.memmove(m.buf, data, m.len)
+
+
+class FakeSfm3000Bus(Sfm3000Emulator):
+    """An I2C bus with a simulated SFM3000 at ``address`` (module docstring), playing the simulated flight's
+    readings on ``clock``; fails inside ``error_windows`` (s from the flight start)."""
+
+    def __init__(self, flow_t: np.ndarray, flow_raw: np.ndarray, clock: ScaledClock, start_unix_s: float, *,
+                 address: int = 0x40, error_windows: list[tuple[float, float]] | None = None) -> None:
+        super().__init__(address)
+        self.flow_t = flow_t
+        self.flow_raw = flow_raw
+        self.clock = clock
+        self.start_unix_s = start_unix_s
+        self.error_windows = error_windows or []
+        self.opens = 0
+
+    def open(self) -> FakeSfm3000Bus:
+        """The bus factory: counts opens; fails like a missing adapter inside an error window."""
+        if self._bus_error():
+            raise FileNotFoundError(errno.ENOENT, "No such file or directory", "/dev/i2c-1")
+        self.opens += 1
+        return self
+
+    def _bus_error(self) -> bool:
+        t = self.clock() - self.start_unix_s
+        return any(a <= t < b for a, b in self.error_windows)
+
+    def _measurement(self) -> int:
+        t = self.clock() - self.start_unix_s
+        k = max(int(np.searchsorted(self.flow_t, t, side="right")) - 1, 0)
+        return int(self.flow_raw[k])
