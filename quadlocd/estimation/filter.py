@@ -116,7 +116,8 @@ _FLOW_STUCK_READS = 20
 _FLOW_STUCK_SPEED_MPS = 0.3
 """Estimated speed above which a repeating flow reading is a stuck sensor (at rest it may repeat), m/s."""
 _FRESH_FIX_S = 0.2
-"""A position fused this recently counts as aided for the velocity update's zeros, s."""
+"""A position fused this recently counts as aided (the velocity update's zeros, the heading check, the online
+flow calibration), s."""
 _EXTRAPOLATE_MAX_S = 0.05
 """Aiding measurements up to this long after the latest IMU sample compare with an extrapolated state."""
 
@@ -467,7 +468,8 @@ class Estimator:
         self.t = ev.t
 
     def _slow(self, t: float) -> bool:
-        """The estimated speed is below ``still_speed_mps`` and the recent flow speed (if any) too."""
+        """The estimated speed is below ``still_speed_mps`` and the recent flow speed (if any) too. The speed also
+        feeds the take-off latch of :mod:`ground`, consulted only right after this, when the IMU is quiet."""
         speed = float(np.linalg.norm(self.state.v_n))
         self._ground.speed(speed)
         if speed > self.p.still_speed_mps:
@@ -781,7 +783,7 @@ class Estimator:
         alpha = self._alpha if self._alpha is not None else 0.0
         sigma_v = vertical_velocity_sigma(alpha, qc) if strategy.quality_control else qc.sigma_vv_mps
         if strategy.nhc:
-            self._nhc.learn(t, level_axes_velocity(self.state, self._axes[0]), aided)
+            self._nhc.learn(t, level_axes_velocity(c_nb, self.state.v_n, self._axes[0]), aided)
         cal = self._flow_calibration()
         v_f = cal.apply(v_f_raw) if (cal is not None and bucket) else v_f_raw
         if self._check_heading(t, v_f):
@@ -825,7 +827,8 @@ class Estimator:
 
     def _check_heading(self, t: float, v_f: float) -> bool:
         """Reset a grossly wrong heading from the course over ground (:mod:`heading_check`); whether it was."""
-        if self._tube_azimuth is None or not self.p.strategy.position_updates or t - self._last_position_t > 0.2:
+        stale = t - self._last_position_t > _FRESH_FIX_S
+        if self._tube_azimuth is None or not self.p.strategy.position_updates or stale:
             self._course_check.clear()
             return False
         _, _, yaw = _euler(self.state.q_nb)
@@ -849,7 +852,7 @@ class Estimator:
         """Feed the online flow calibration with the EKF's own tube-axis speed while well aided."""
         if not (self.p.strategy.position_updates and self.p.online_flow_calibration and math.isfinite(v_f_raw)):
             return
-        if t - self._last_position_t > 0.2 or abs(roll) > math.radians(10) or abs(pitch) > math.radians(10):
+        if t - self._last_position_t > _FRESH_FIX_S or abs(roll) > math.radians(10) or abs(pitch) > math.radians(10):
             return
         v_b = self._axes @ (c_nb.T @ self.state.v_n)
         if v_b[0] < 0.3 or abs(v_b[1]) > 0.3 * v_b[0] or float(self.P.diagonal()[DV].max()) > 0.05**2:

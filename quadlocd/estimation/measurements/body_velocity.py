@@ -75,10 +75,8 @@ def level_velocity(state: NominalState, omega_meas_b: Array, lever_b: Array, *, 
     """
     C_nb = dcm_from_quat(state.q_nb)
     a = np.asarray(axis_b, dtype=float)
-    f = C_nb @ (a / np.linalg.norm(a))
+    f, cb, sb = _azimuth(C_nb, a / np.linalg.norm(a))
     rho2 = f[0] * f[0] + f[1] * f[1]
-    beta = math.atan2(f[1], f[0])
-    cb, sb = math.cos(beta), math.sin(beta)
     L = np.array([[-sb, cb, 0.0], [0.0, 0.0, 1.0]])
     lever = np.asarray(lever_b, dtype=float)
     r_n = C_nb @ np.cross(omega_meas_b - state.b_g, lever)
@@ -92,10 +90,15 @@ def level_velocity(state: NominalState, omega_meas_b: Array, lever_b: Array, *, 
     return Measurement(L @ v, H, np.diag(np.square(sigmas)))
 
 
-def level_axes_velocity(state: NominalState, axis_b: Array) -> Array:
-    """The velocity (m/s) along, across and down the level frame of the sensor axis (see :func:`level_velocity`)."""
-    f = dcm_from_quat(state.q_nb) @ np.asarray(axis_b, dtype=float)
+def level_axes_velocity(C_nb: Array, v_n: Array, axis_b: Array) -> Array:
+    """The velocity ``v_n`` (NED m/s) along, across and down the level frame of the sensor axis ``axis_b``
+    (body FRD) at attitude ``C_nb`` (see :func:`level_velocity`)."""
+    _, cb, sb = _azimuth(C_nb, np.asarray(axis_b, dtype=float))
+    return np.array([cb * v_n[0] + sb * v_n[1], -sb * v_n[0] + cb * v_n[1], v_n[2]])
+
+
+def _azimuth(C_nb: Array, axis_b: Array) -> tuple[Array, float, float]:
+    """The axis in the navigation frame and the cosine and sine of its azimuth (from north, clockwise)."""
+    f = C_nb @ axis_b
     beta = math.atan2(f[1], f[0])
-    cb, sb = math.cos(beta), math.sin(beta)
-    v = state.v_n
-    return np.array([cb * v[0] + sb * v[1], -sb * v[0] + cb * v[1], v[2]])
+    return f, math.cos(beta), math.sin(beta)
