@@ -185,6 +185,9 @@ class Daemon:
         self._origin_confirmed = False
         """The FC reported its origin this boot (ours or not: :attr:`_origin_ours`)."""
         self._origin_ours = False
+        m = self._origin_message()
+        self._origin_e7 = (m.latitude, m.longitude, m.altitude)
+        """Our ``[origin]`` as SET_GPS_GLOBAL_ORIGIN carries it: degE7, degE7, mm."""
         self._next_origin = 0.0
         self._home_sent = False
         self._pending_solution: NavSolution | None = None
@@ -220,7 +223,7 @@ class Daemon:
         if msg.get_srcSystem() != self.cfg.mavlink.system_id or msg.get_srcComponent() != self.link.fc_component_id:
             return
         self._origin_confirmed = True
-        self._origin_ours = (msg.latitude, msg.longitude, msg.altitude) == self._origin_ints()
+        self._origin_ours = (msg.latitude, msg.longitude, msg.altitude) == self._origin_e7
         fields = {"lat": msg.latitude * 1e-7, "lon": msg.longitude * 1e-7, "alt_m": msg.altitude * 1e-3}
         if self._origin_ours:
             self.stats.origin_confirmed += 1
@@ -228,12 +231,7 @@ class Daemon:
             return
         self.stats.origin_mismatch += 1
         self._notify(Notice(2, "QL: FC origin is not [origin]; reboot FC", "flight controller origin differs",
-                            {**fields, "expected": self._origin_ints()}))
-
-    def _origin_ints(self) -> tuple[int, int, int]:
-        """Our ``[origin]`` as SET_GPS_GLOBAL_ORIGIN carries it: degE7, degE7, mm."""
-        m = self._origin_message()
-        return m.latitude, m.longitude, m.altitude
+                            {**fields, "expected": self._origin_e7}))
 
     def _origin_message(self) -> mavlink.MavMessage:
         o = self.cfg.origin

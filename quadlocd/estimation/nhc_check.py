@@ -41,8 +41,9 @@ flight it made the filter worse than plain multilateration (issue #15). The rule
 - **Noise.** The configured sigma, or the learned RMS where that is larger.
 - **Outages.** What was learned is carried into them unchanged: nothing updates it without aiding.
 
-Axes are the flow sensor's (:func:`~quadlocd.estimation.measurements.body_velocity.sensor_axes`):
-0 forward (the tube), 1 lateral, 2 vertical.
+Axes are those of the flow sensor's level frame
+(:func:`~quadlocd.estimation.measurements.body_velocity.level_axes_velocity`): 0 along the tube's azimuth,
+1 across it, 2 down.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ TURN_RATE_RADPS: Final = math.radians(15.0)
 SETTLE_S: Final = 2.0
 """How long after a turn the velocity is taken to follow the nose again, s."""
 MAX_DEPARTURE_MPS: Final = 0.3
-"""Learned RMS body speed along an axis above which its zero is not fused, m/s."""
+"""Learned RMS speed along an axis (level frame of the sensor axis) above which its zero is not fused, m/s."""
 AGREE_SIGMA: Final = 3.0
 """A zero whose innovation exceeds this many of its own sigmas is not fused."""
 
@@ -89,7 +90,8 @@ class NhcCheck:
         return t - self._last_turn_t >= SETTLE_S
 
     def learn(self, t: float, v_s: NDArray[np.float64], aided: bool) -> None:
-        """The estimated velocity in the sensor axes (m/s) at a velocity-update time; learns while ``aided``."""
+        """The estimated velocity (m/s) along, across and down the sensor axis' level frame at a velocity-update
+        time; learns while ``aided``."""
         last, self._last_learn_t = self._last_learn_t, t if aided else None
         if not aided:
             return
@@ -103,7 +105,7 @@ class NhcCheck:
         self._learned_s += dt
 
     def departure_mps(self, axis: int) -> float | None:
-        """The learned RMS body speed along ``axis`` (m/s), None before :data:`LEARN_MIN_S` of it."""
+        """The learned RMS speed along ``axis`` (m/s), None before :data:`LEARN_MIN_S` of it."""
         return math.sqrt(float(self._ms[:, axis].max())) if self._learned_s >= LEARN_MIN_S else None
 
     def sigma(self, t: float, axis: int, configured_mps: float, innovation_mps: float, *,
