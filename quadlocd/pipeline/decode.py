@@ -67,7 +67,7 @@ FC_COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1
 
 _VEHICLE_STATE = frozenset({"HEARTBEAT", "EXTENDED_SYS_STATE"})
 """Messages read only from the autopilot component."""
-_VEHICLE_STATE_IDS = frozenset({mavlink2.MAVLINK_MSG_ID_HEARTBEAT, mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE})
+_VEHICLE_STATE_IDS = frozenset(getattr(mavlink2, f"MAVLINK_MSG_ID_{name}") for name in _VEHICLE_STATE)
 
 _MAV2_HEADER = 10
 _TUNNEL_DATA = _MAV2_HEADER + 5
@@ -127,8 +127,9 @@ class RecordingDecoder:
         self._last_pressure: float | None = None
         self._last_press_abs: float | None = None  # SCALED_PRESSURE.press_abs (hPa) of the last baro event
         self.heard: dict[str, float] = {}
-        """Source -> arrival time (s) of its latest message, repeats included: a sensor at rest whose reading
-        does not change (SITL's barometer and compass) is there, though it gives no new event."""
+        """Source -> arrival time (s) of its latest valid reading, repeats included: a sensor at rest whose
+        reading does not change (SITL's barometer and compass) is there, though it gives no new event; a compass
+        reading 0 (none) or an invalid pressure is not heard."""
         ids = (settings.system_id, settings.component_id)
         own = bytes(ids) + TUNNEL_ID.to_bytes(3, "little") if all(0 <= k <= 0xFF for k in ids) else None
         self._fc_ids = (settings.system_id, FC_COMPONENT_ID)
@@ -267,30 +268,32 @@ class RecordingDecoder:
             imu, mag = convert(msg, t, not repeat)
         out: list[SensorEvent] = [imu]
         self.counters.events[Source.IMU] += 1
-        self.heard[Source.MAG] = arrival_s
         if repeat:
             # An identical reading is the FC re-sending its last compass sample, not a new one.
             self.counters.duplicates[Source.MAG] += 1
+            self.heard[Source.MAG] = arrival_s
         elif mag is not None:
+            self.heard[Source.MAG] = arrival_s
             self._last_mag = tuple(mag.m_b.tolist())
             out.append(mag)
             self.counters.events[Source.MAG] += 1
         return out
 
     def _baro(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
-        self.heard[Source.BARO] = arrival_s
         if msg.press_abs == self._last_press_abs:
             # The last event's reading again (so valid, same pressure): the FC re-sending its barometer's last
             # sample (its task runs slower than the message). A duplicate, known before its time is mapped:
             # the FC clock and the reboot check have the other messages' stamps (RAW_IMU alone 50 a second;
             # with a millisecond-stamped IMU type a repeat could have set the minimum-latency bound, < 1 ms).
             self.counters.duplicates[Source.BARO] += 1
+            self.heard[Source.BARO] = arrival_s
             return []
         t = self._fc_time(arrival_s, msg, name)
         ev = mavlink.scaled_pressure_to_event(msg, t) if t is not None else None
         if not isinstance(ev, BaroEvent):
             self.counters.decode_errors[Source.BARO] += 1
             return []
+        self.heard[Source.BARO] = arrival_s
         if ev.pressure_pa == self._last_pressure:
             self.counters.duplicates[Source.BARO] += 1
             return []

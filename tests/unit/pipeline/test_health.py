@@ -84,6 +84,21 @@ def test_the_decoder_hears_repeated_readings() -> None:
     assert decoder.counters.duplicates[Source.BARO] == 2
 
 
+def test_a_compass_that_reads_nothing_is_not_heard() -> None:
+    """ArduPilot sends a zero field in RAW_IMU without a compass: the IMU goes on, the magnetometer is not
+    heard, so a compass that drops out is still reported lost."""
+    from quadlocd.pipeline.decode import DecoderSettings, RecordingDecoder
+    from quadlocd.protocols.mavlink import build_raw_imu, new_mav
+
+    decoder = RecordingDecoder(DecoderSettings())
+    mav = new_mav(1, 1)
+    for k, field in enumerate(((20.0, 1.0, 40.0), (20.0, 1.0, 40.0), (0.0, 0.0, 0.0))):
+        msg = build_raw_imu(1_000_000 + 10_000 * k, (0.0, 0.0, 0.0), (0.0, 0.0, -9.8), field, 25.0)
+        msg.pack(mav)
+        decoder.feed(100.0 + 0.01 * k, msg)
+    assert decoder.heard[Source.MAG] == 100.01  # the repeat was heard, the zero field not
+
+
 def test_magnetometer_disturbed_when_most_headings_are_refused_and_usable_again() -> None:
     h = HealthMonitor({Source.MAG}, 2.0)
     out = []
