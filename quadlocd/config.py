@@ -395,6 +395,12 @@ class EstimatorConfig(Section):
     """T_theta1, T_theta2 of the pitch rule, degrees (paper: 10, 30)."""
     online_flow_calibration: bool = True
     """Estimate the flow bias and scale while ultrasonic updates are fused (``full`` only)."""
+    drag_aiding: bool = True
+    """Learn the rotor drag and the draft while ultrasonic updates are fused, and fuse the drag's velocity in
+    dead reckoning (``full`` only; docs/estimator.md)."""
+    dead_reckoning_zeros: bool = False
+    """Fuse the non-holonomic zeros in dead reckoning with ``full`` too (docs/estimator.md: in the loop with
+    the flight controller they hold only because the estimate says so)."""
     zupt: bool = True
     """Zero-velocity and zero-rate updates while still."""
     gyro_noise_dps_rthz: Positive = 0.05

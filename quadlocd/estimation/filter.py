@@ -81,6 +81,8 @@ from quadlocd.core.outputs import AidStatus, Mode, NavSolution
 from quadlocd.core.units import baro_height_m
 from quadlocd.estimation import kalman
 from quadlocd.estimation.ahrs import AhrsHeading, AhrsParams
+from quadlocd.estimation.drag import EPOCH_S as _DRAG_EPOCH_S
+from quadlocd.estimation.drag import DragLearner, drag_velocity
 from quadlocd.estimation.flowcal import FlowCalibration, OnlineFlowCalibration
 from quadlocd.estimation.gating import chi2_quantile, normal_quantile
 from quadlocd.estimation.ground import GroundState
@@ -222,6 +224,8 @@ class Estimator:
         """Whether the vehicle stands on the ground (zero-motion updates only then); kept across restarts."""
         self._nhc = NhcCheck()
         """Where the non-holonomic zeros hold, learned while aided; kept across restarts."""
+        self._drag = DragLearner()
+        """The rotor drag and the draft, learned while aided (:mod:`drag`); kept across restarts."""
         self._handlers: dict[type, Callable[[Any], list[Output]]] = {
             ImuEvent: self._imu, BeaconPositionsEvent: self._beacon_positions, BaroEvent: self._baro,
             AttitudeEvent: self._attitude, MagEvent: self._mag, FlowEvent: self._flow, RangesEvent: self._ranges,
@@ -252,6 +256,7 @@ class Estimator:
         self._flow_bucket: list[tuple[float, float]] = []
         self._flow_last = math.nan
         self._flow_repeats = 0
+        self._flow_stuck = False
         self._last_position_t = -math.inf
         self._first_rejection_t: float | None = None
         self._aligning_since: float | None = None
@@ -267,6 +272,10 @@ class Estimator:
         self._cov_imu_steps = 0
         self._last_imu_t: float | None = None
         self._course_check.clear()
+        self._f_sum = np.zeros(3)
+        self._f_count = 0
+        self._drag_samples: list[tuple[Array, Array]] = []
+        self._next_drag_t = -math.inf
 
     @property
     def initialised(self) -> bool:
@@ -311,10 +320,16 @@ class Estimator:
     def _flow(self, ev: FlowEvent) -> list[Output]:
         if not (self.p.flow_enabled and math.isfinite(ev.flow_slm)):
             return []
-        self._flow_repeats = self._flow_repeats + 1 if ev.flow_slm == self._flow_last else 0
+        repeated = ev.flow_slm == self._flow_last
+        self._flow_repeats = self._flow_repeats + 1 if repeated else 0
         self._flow_last = ev.flow_slm
         if self._flow_repeats >= _FLOW_STUCK_READS and float(np.linalg.norm(self.state.v_n)) > _FLOW_STUCK_SPEED_MPS:
             # A stuck sensor: a moving vehicle's flow reading never repeats to the bit (turbulence, 0.5 % noise).
+            self._flow_stuck = True
+        # Stuck until the reading changes, whatever the speed: a stuck reading once fused while the estimate was
+        # slow held the estimate against the drag and tilted it (ArduCopter SITL, the flow stuck in an outage).
+        self._flow_stuck = self._flow_stuck and repeated
+        if self._flow_stuck:
             self.counters.rejected["flow_stuck"] += 1
             return []
         self._flow_bucket.append((ev.t, ev.flow_slm * self.p.mps_per_slm))
@@ -435,8 +450,11 @@ class Estimator:
         if still and self.p.zupt and ev.t >= self._next_zupt_t:
             self._next_zupt_t = ev.t + _ZUPT_PERIOD_S
             out += self._zero_motion(ev)
+        self._f_sum += ev.f_b
+        self._f_count += 1
         if ev.t >= self._next_velocity_t:
             self._next_velocity_t = ev.t + 1.0 / self.p.velocity_update_hz
+            out += self._drag_epoch(ev.t)
             out += self._velocity(ev.t, still)
         self._check_health(ev.t)
         out.append(self._solution())
@@ -753,6 +771,41 @@ class Estimator:
                 return fit.calibration
         return self._flow_cal_config
 
+    def _aided(self, t: float) -> bool:
+        """Fixes are being fused now: in the second before an outage is declared the ranges are gone already."""
+        return self.mode is Mode.AIDED and t - self._last_position_t <= _FRESH_FIX_S
+
+    def _drag_epoch(self, t: float) -> list[Output]:
+        """At each velocity-update time: collect the state for the drag epoch; at its end learn the drag while
+        aided, or fuse it in dead reckoning (:mod:`drag`)."""
+        c_nb = dcm_from_quat(self.state.q_nb)
+        self._drag_samples.append((c_nb.T @ self.state.v_n, c_nb))
+        if t < self._next_drag_t:
+            return []
+        self._next_drag_t = t + _DRAG_EPOCH_S
+        f_mean = self._f_sum / max(self._f_count, 1)
+        v_b = np.mean([v for v, _ in self._drag_samples], axis=0)
+        c_mean = np.mean([c for _, c in self._drag_samples], axis=0)
+        self._f_sum = np.zeros(3)
+        self._f_count = 0
+        self._drag_samples.clear()
+        if not (self.p.drag_aiding and self.p.strategy.position_updates) or self._ground.on_ground(t):
+            return []
+        if self._aided(t):
+            self._drag.add(t, f_mean - self.state.b_a, v_b, c_mean)
+            return []
+        if not self._drag.ready():
+            return []
+        m = drag_velocity(self._drag, f_mean, self.state.b_a, v_b, c_nb, self.state.v_n)
+        return [self._fuse_sequential("drag", "velocity", t, m, [self.p.velocity_gate_sigma] * 2)]
+
+    def _wind_along_tube(self, c_nb: Array) -> float:
+        """The learned draft's component along the flow tube (m/s; 0 before the drag fit is ready)."""
+        if not (self.p.drag_aiding and self._drag.ready()):
+            return 0.0
+        w = self._drag.wind_n()
+        return float(self._axes[0] @ (c_nb.T @ np.array([w[0], w[1], 0.0])))
+
     def _velocity(self, t: float, still: bool) -> list[Output]:
         strategy = self.p.strategy
         bucket = [v for (tf, v) in self._flow_bucket if tf >= t - _FLOW_MAX_AGE_S]
@@ -761,13 +814,13 @@ class Estimator:
         v_f_raw = sum(bucket) / len(bucket) if bucket else math.nan
         if strategy.forward_velocity and bucket:
             rows.append(0)
-        # Aided means fixes being fused now: in the second before an outage is declared the ranges are gone
-        # already, and nothing opposes a zero (module docstring).
-        aided = self.mode is Mode.AIDED and t - self._last_position_t <= _FRESH_FIX_S
+        aided = self._aided(t)
         sigma_lat = self.p.sigma_lateral_mps
         if strategy.nhc and (self.p.nhc_while_aided or not aided):
-            # Dead reckoning: the zeros only beside a forward speed (module docstring, "without a flow reading").
-            if rows or aided:
+            # Dead reckoning: the zeros only beside a forward speed (module docstring, "without a flow reading"),
+            # and with position updates only where configured ("in the loop").
+            dr_zeros = self.p.dead_reckoning_zeros or not strategy.position_updates
+            if aided or (rows and dr_zeros):
                 rows += [1, 2]
         elif strategy.nhc:
             # Aided: the lateral zero only with a wide noise, enough to make a grossly wrong heading
@@ -786,6 +839,10 @@ class Estimator:
             self._nhc.learn(t, level_axes_velocity(c_nb, self.state.v_n, self._axes[0]), aided)
         cal = self._flow_calibration()
         v_f = cal.apply(v_f_raw) if (cal is not None and bucket) else v_f_raw
+        if not aided:
+            # The flow measures the air's speed through the tube; the draft along it makes that a ground speed.
+            # Only in dead reckoning: while aided the draft is learned from the velocity the flow helps estimate.
+            v_f += self._wind_along_tube(c_nb)
         if self._check_heading(t, v_f):
             return []
         v_meas = np.array([v_f if bucket else 0.0, 0.0, 0.0])
@@ -992,6 +1049,12 @@ class Estimator:
             self.P[PSI, PSI] += np.eye(3) * self.p.inflate_attitude_rad**2
             self.counters.resets["inflate"] += 1
         if status.fused:
+            if self.mode is Mode.DEAD_RECKONING:
+                # The first fix after an outage moves the estimate by the dead-reckoning error at once: the
+                # reset_counter tells the flight controller to take the new position rather than gate it out
+                # (ArduPilot EKF3 resets to it; docs/daemon.md, "When the daemon cannot vouch").
+                self.reset_counter += 1
+                self.counters.resets["reacquired"] += 1
             self._last_position_t = t
             self._first_rejection_t = None
             self.mode = Mode.AIDED

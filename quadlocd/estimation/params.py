@@ -116,6 +116,10 @@ class EstimatorParams:
     sigma_lateral_mps: float = 0.2
     nhc_while_aided: bool = False
     aided_lateral_sigma_mps: float = 0.25
+    drag_aiding: bool = True
+    """``full``: learn the rotor drag while aided and fuse it in dead reckoning (:mod:`drag`)."""
+    dead_reckoning_zeros: bool = False
+    """``full``: fuse the non-holonomic zeros in dead reckoning too (the paper's strategies always do)."""
     velocity_gate_sigma: float = 5.0
     qc: QcParams = field(default_factory=QcParams)
     # Position.

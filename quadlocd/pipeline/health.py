@@ -61,7 +61,7 @@ _SOURCE_OF: dict[type, str] = {
 """Events that show a source alive (beacon positions say nothing about measurements: not counted)."""
 _SOURCE_NAMES: dict[str, tuple[str, str]] = {
     Source.IMU: ("IMU", "no solution, not sending"), Source.BARO: ("baro", "height unaided"),
-    Source.MAG: ("mag", "heading from gyro only"), Source.FLOW: ("flow", "NHC only"),
+    Source.MAG: ("mag", "heading from gyro only"), Source.FLOW: ("flow", "drag/INS only"),
     Source.MARVELMIND: ("beacons", "dead reckoning"),
 }
 
