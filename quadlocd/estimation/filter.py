@@ -39,12 +39,14 @@ When to fuse (this module) is kept apart from how (``measurements``, ``kalman``)
   beacons at one height see height poorly near their plane; the barometer does not.
 - **ZUPT/ZARU** while still and known to be on the ground (:mod:`ground`: the FC's land detector or
   armed state, or before the first take-off; never in flight), every strategy.
-- **Without a flow reading, no zeros in dead reckoning** (flow disabled, dead, stuck -- 20 identical
-  readings in a row while moving -- or silent in the interval):
-  the forward velocity is then unobserved, the zeros hold only the other two components, and a zero the
-  flight violates (a GUIDED corner, ArduPilot's cross-track corrections with the nose on the waypoint)
-  removes real velocity with nothing to show it. Replayed from ArduCopter SITL in the loop, 6 s into an
-  outage: 0.9 m error by the INS alone, 10.1 m with the zeros. The covariance then grows as the INS's.
+- **No zeros in dead reckoning with ``full``** (unless ``dead_reckoning_zeros``): in the loop with the
+  flight controller a zero holds the sideways velocity the FC flies on at 0, so the real drift is never
+  corrected and the zero cannot see it (docs/estimator.md; ArduCopter SITL: 8-16 m off the path in a 12 s
+  outage with the flow on). The paper's dead-reckoning strategies keep them beside a flow reading (none
+  with the flow disabled, dead, stuck -- 20 identical readings in a row while moving, then until the
+  reading changes -- or silent in the interval).
+- **Rotor drag** (``full``, :mod:`drag`): learned while aided, fused in dead reckoning as the body-axis
+  ground velocity; the learned draft also turns the flow's air speed into a ground speed there.
 - **The non-holonomic zeros check themselves** (:mod:`nhc_check`): each is fused only where the aided
   flight showed the body velocity along its axis to stay near zero, and while the state agrees with it.
 - **Online flow calibration** (``full``): least squares of the raw flow speed against the

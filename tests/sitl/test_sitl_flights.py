@@ -117,3 +117,30 @@ def test_square_after_a_reboot_on_the_ground(sitl: subprocess.Popen[bytes], tmp_
     _assert_flown(code, doc, workdir)
     assert doc["reboot_recovery_s"] <= 30.0
     assert sitl.poll() is None  # SITL re-executes itself in the same process
+
+
+OUTAGE = ("--square", "6", "--speed", "1.5", "--outage-leg", "3", "--outage-s", "12")
+"""Issue #14's acceptance flight: a GUIDED 6 m square at 1.5 m/s, the beacons silent for 12 s from 1 s into leg 3."""
+
+
+@pytest.mark.parametrize("case", [
+    ("--ekf-sources", "full"),
+    ("--ekf-sources", "position-only"),
+    ("--ekf-sources", "full", "--flow", "sim", "--wind", "0.2", "--flow-fail", "stuck", "--flow-fail-at", "2"),
+], ids=["flow-off-full", "flow-off-position-only", "flow-stuck"])
+def test_an_outage_is_no_flyaway(sitl: subprocess.Popen[bytes], tmp_path: Path, case: tuple[str, ...]) -> None:
+    _, doc, _ = _fly(tmp_path, *OUTAGE, *case)
+    safety = doc["safety"]
+    assert safety["max_path_deviation_m"] <= 2.0, safety
+    assert safety["p99_true_speed_mps"] <= 2.5, safety
+    assert not safety["confident_while_wrong"], safety
+    assert safety["ekf_h_rms_beacons_m"] <= 0.3, safety
+
+
+def test_an_outage_with_the_flow_in_a_draft(sitl: subprocess.Popen[bytes], tmp_path: Path) -> None:
+    _, doc, _ = _fly(tmp_path, *OUTAGE, "--ekf-sources", "full", "--flow", "sim", "--wind", "0.2")
+    safety = doc["safety"]
+    assert safety["ekf_h_max_outage_m"] <= 1.0, safety
+    assert not safety["confident_while_wrong"], safety
+    assert safety["corners_within"] == safety["corners_planned"], safety
+    assert safety["ekf_h_rms_beacons_m"] <= 0.1, safety
