@@ -5,6 +5,18 @@ latency``, with ``latency >= latency_min``. The minimum-latency filter keeps the
 ``arrival - source`` seen in a sliding window, which converges on ``offset + latency_min``;
 subtracting the configured (or TIMESYNC-measured) minimum latency gives the offset. A source
 clock that jumps backwards (a reboot) resets the estimate.
+
+**A source clock that steps or drifts behind ours.** ArduPilot SITL on a loaded computer pauses
+(its clock stands still for 0.1-0.3 s and does not catch up) and runs slow (90 % of real time). Then
+``arrival - source`` grows, and a window's minimum holds the old, smaller value for the whole
+window: the mapped times lagged by 0.3-0.8 s, every FC message looked older than the fusion horizon,
+and the reorder buffer dropped up to 6.5 s of IMU samples as late (the daemon stopped sending, the
+FC's EKF failsafe landed the vehicle). So when the minimum of the last :data:`STEP_WINDOW_S` exceeds
+the window's by more than :data:`STEP_TOLERANCE_S`, the clock has stepped (or drifted that far):
+the window restarts from those recent samples (:attr:`MinLatencyClock.steps` counts it). A latency
+that rises by more than the tolerance for a whole :data:`STEP_WINDOW_S` is taken for a step too;
+the mapped times are then late by that latency until it falls again (the minimum follows a fall at
+once). A crystal's 20-50 ppm never comes near the tolerance.
 """
 
 from __future__ import annotations
@@ -12,7 +24,12 @@ from __future__ import annotations
 import statistics
 from collections import deque
 from dataclasses import dataclass
-from typing import Literal
+from typing import Final, Literal
+
+STEP_WINDOW_S: Final = 1.0
+"""Span of the recent minimum compared with the window's, s."""
+STEP_TOLERANCE_S: Final = 0.05
+"""A recent minimum this much above the window's is a step of the source clock, s (module docstring)."""
 
 
 class MinLatencyClock:
@@ -26,23 +43,35 @@ class MinLatencyClock:
         self.window_s = window_s
         self.latency_min_s = latency_min_s
         self._samples: deque[tuple[float, float]] = deque()  # (arrival, arrival - source)
+        self._recent: deque[tuple[float, float]] = deque()  # the same over the last STEP_WINDOW_S
         self._last_source: float | None = None
         self.resets = 0
+        self.steps = 0
+        """Steps of the source clock followed (module docstring)."""
+        self.step_s: float | None = None
+        """Arrival time (s) from which the window was restarted at the latest step."""
 
     def update(self, source_s: float, arrival_s: float) -> float:
         """Feed one (source time, arrival time) pair; return the source time mapped locally."""
         if self._last_source is not None and source_s < self._last_source - 1.0:
             self._samples.clear()
+            self._recent.clear()
             self.resets += 1
         self._last_source = source_s
         d = arrival_s - source_s
-        samples = self._samples
-        # Monotonic deque: keep only candidates that can still be the window minimum.
-        while samples and samples[-1][1] >= d:
-            samples.pop()
-        samples.append((arrival_s, d))
-        while samples[0][0] < arrival_s - self.window_s:
-            samples.popleft()
+        for samples, span in ((self._samples, self.window_s), (self._recent, STEP_WINDOW_S)):
+            # Monotonic deque: keep only candidates that can still be the window minimum.
+            while samples and samples[-1][1] >= d:
+                samples.pop()
+            samples.append((arrival_s, d))
+            while samples[0][0] < arrival_s - span:
+                samples.popleft()
+        recent = self._recent
+        if recent[0][1] - self._samples[0][1] > STEP_TOLERANCE_S:
+            # Every sample of the last STEP_WINDOW_S is that much later than the window's minimum: a step.
+            self._samples = deque(recent)
+            self.steps += 1
+            self.step_s = arrival_s - STEP_WINDOW_S
         return self.to_local(source_s)
 
     @property
@@ -94,6 +123,8 @@ class FcClock:
 
     The estimate is the TIMESYNC offset capped by that bound; without TIMESYNC samples in the
     window it is the bound minus the minimum latency last measured with TIMESYNC (0 if never).
+    When the arrivals show the FC clock stepped (module docstring), the round trips from before the
+    step are dropped.
     """
 
     def __init__(self, window_s: float = 10.0, best_n: int = 3) -> None:
@@ -121,10 +152,15 @@ class FcClock:
     def add_arrival(self, t_fc_s: float, arrival_s: float) -> None:
         """A message stamped ``t_fc_s`` on the FC clock arrived at companion time ``arrival_s``."""
         arrivals = self._arrivals
-        before = arrivals.offset_s
+        before, steps = arrivals.offset_s, arrivals.steps
         arrivals.update(t_fc_s, arrival_s)
         samples = self._samples
-        if samples and samples[0][0] < arrival_s - self.window_s:
+        if arrivals.steps != steps and arrivals.step_s is not None:
+            # The FC clock stepped (MinLatencyClock): round trips from before it measured the old offset.
+            while samples and samples[0][0] < arrivals.step_s:
+                samples.popleft()
+            self._choose_best()
+        elif samples and samples[0][0] < arrival_s - self.window_s:
             self._prune(arrival_s)
             self._choose_best()
         elif arrivals.offset_s == before and self._offset is not None:

@@ -82,3 +82,49 @@ def test_fc_clock_equals_its_definition_after_every_sample(steps: list[tuple[boo
             assert clock.offset_s is None
         else:
             assert clock.offset_s == pytest.approx(expected, abs=1e-9)
+
+
+def _sitl_like(pauses: list[tuple[float, float]], rate: float, seed: int) -> float:
+    """The worst mapping error (s) of an FC clock that pauses (``(local time, seconds)``) and runs at ``rate``,
+    read at 100 Hz with 0.5 ms + exponential(2 ms) latency, TIMESYNC at 1 Hz with 2-250 ms round trips; judged
+    from 15 s on and outside the 1.5 s after each pause (STEP_WINDOW_S to notice it)."""
+    rng = np.random.default_rng(seed)
+    local0 = 1797791865.0
+    clock = FcClock()
+    worst, next_sync, lost = 0.0, 0.0, 0.0
+    t_fc = 30.0
+    for local in np.arange(local0, local0 + 60.0, 0.01):
+        rel = local - local0
+        paused = next((s for a, s in pauses if a <= rel < a + s), None)
+        if paused is not None:
+            lost += 0.01
+            continue  # the FC clock stands still and sends nothing
+        t_fc = 30.0 + rate * (rel - lost)
+        clock.add_arrival(float(t_fc), float(local + 0.0005 + rng.exponential(0.002)))
+        if local >= next_sync:
+            next_sync = local + 1.0
+            rtt = float(rng.uniform(0.002, 0.25))
+            clock.add_timesync(float(local), rtt, float(30.0 + rate * (rel + 0.5 * rtt - lost)))
+        settling = any(a <= rel < a + s + 1.5 for a, s in pauses)
+        if rel > 15.0 and not settling:
+            worst = max(worst, abs(clock.to_local(float(t_fc)) - local))
+    return worst
+
+
+def test_a_source_clock_that_pauses_is_followed() -> None:
+    """ArduPilot SITL on a loaded computer: its clock stood still for 0.13 s and 0.2 s, and did not catch up.
+    Before, the mapped times lagged by the pauses for the 10 s window, longer than the fusion horizon."""
+    assert _sitl_like([(20.0, 0.13), (33.0, 0.2)], 1.0, 7) < 0.06
+
+
+def test_a_source_clock_slower_than_ours_is_followed() -> None:
+    """SITL at 92 % of real time: the lag stays within the step tolerance and the drift over the recent window."""
+    assert _sitl_like([], 0.92, 8) < 0.06 + 0.08 + 0.01
+
+
+def test_a_steady_clock_takes_no_step() -> None:
+    rng = np.random.default_rng(9)
+    clock = MinLatencyClock()
+    for s in np.arange(0.0, 120.0, 0.01):
+        clock.update(float(s), float(s + 1e9 + 0.0005 + rng.exponential(0.01)))
+    assert clock.steps == 0
