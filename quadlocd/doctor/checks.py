@@ -33,6 +33,10 @@ SPREAD_WARN_S: Final = 0.005
 """Offsets of the best round trips spread more than this: the clock estimate is poor, s."""
 POSITION_AGREEMENT_M: Final = 0.5
 """LOCAL_POSITION_NED within this of our last estimate counts as agreeing, m."""
+EXTNAV_RATES_HZ: Final = {mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.0,
+                          mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 4.0}
+"""Requested for the external-navigation check (by the doctor and the daemon), Hz: not among the sensor streams
+of :func:`quadlocd.daemon.requested_rates` the stream checks and the baud budget count (~200 B/s)."""
 
 
 def mavlink_channel(obs: Observation) -> int | None:
@@ -53,23 +57,26 @@ def stream_rate_names(channel: int) -> list[str]:
     return [f"SR{channel}_{g}" for g in groups] + [f"MAV{channel + 1}_{g}" for g in groups]
 
 
-def _explain(stream: StreamStats, achieved: float, obs: Observation, requested: Mapping[int, float]) -> str:
-    """Why ``stream`` falls short, as far as the observation tells."""
+def _explain(stream: StreamStats, achieved: float, obs: Observation,
+             requested: Mapping[int, float]) -> tuple[str, str]:
+    """Why ``stream`` falls short, as far as the observation tells: the fix, and the fix in a few words."""
     loop_hz = obs.value("SCHED_LOOP_RATE") or 400.0
     if stream.result is not None and stream.result != mavlink2.MAV_RESULT_ACCEPTED:
         name = mavlink2.enums["MAV_RESULT"][stream.result].name
         if stream.result == mavlink2.MAV_RESULT_DENIED and stream.requested_hz > 0.8 * loop_hz:
             return (f"SET_MESSAGE_INTERVAL {name}: faster than 0.8 x SCHED_LOOP_RATE {shown(loop_hz)} Hz; "
-                    f"lower the [mavlink] rate or raise SCHED_LOOP_RATE")
-        return f"SET_MESSAGE_INTERVAL answered {name}"
+                    f"lower the [mavlink] rate or raise SCHED_LOOP_RATE"), "lower [mavlink] rate"
+        return f"SET_MESSAGE_INTERVAL answered {name}", "rate refused"
     if stream.result is None and stream.requested_hz > 0 and stream.msg_id in requested:
-        return "SET_MESSAGE_INTERVAL never acknowledged: is the link one-way, or the FC another autopilot?"
+        return ("SET_MESSAGE_INTERVAL never acknowledged: is the link one-way, or the FC another autopilot?",
+                "not ACKed")
     baud = obs.value(f"SERIAL{obs.fc_serial}_BAUD") if obs.fc_serial is not None else None
     if baud is not None:
         need, have = stream_bytes_per_s(requested), baud_bps(baud) / BITS_PER_BYTE
         if need > have:
             return (f"baud budget: the requested streams need {need:.0f} B/s, SERIAL{obs.fc_serial}_BAUD "
-                    f"{shown(baud)} gives {have:.0f} B/s; set SERIAL{obs.fc_serial}_BAUD 921 and [mavlink] baud 921600")
+                    f"{shown(baud)} gives {have:.0f} B/s; set SERIAL{obs.fc_serial}_BAUD 921 and [mavlink] baud "
+                    f"921600"), f"set SERIAL{obs.fc_serial}_BAUD 921"
     channel = mavlink_channel(obs)
     group = STREAM_GROUPS.get(stream.msg_id)
     if channel is not None and group is not None:
@@ -78,13 +85,19 @@ def _explain(stream: StreamStats, achieved: float, obs: Observation, requested: 
             if rate and abs(rate - achieved) <= max(1.0, 0.3 * rate):
                 return (f"{name} = {shown(rate)} Hz: a stream-rate request (a ground station's REQUEST_DATA_STREAM "
                         f"writes it) overrides SET_MESSAGE_INTERVAL; set {name} 0 and keep ground stations from "
-                        f"requesting streams on this link (MAV{channel + 1}_OPTIONS bit 2 where it exists)")
+                        f"requesting streams on this link (MAV{channel + 1}_OPTIONS bit 2 where it exists)"), \
+                    f"set {name} 0"
     interval_ms = math.floor(1e3 / stream.requested_hz) if stream.requested_hz > 0 else 0
     return (f"ArduPilot's scheduler: streams go out from the main loop (SCHED_LOOP_RATE {shown(loop_hz)} Hz) in "
             f"whole-ms intervals ({interval_ms} ms here), one rate bucket at a time within the loop's time budget "
             f"(GCS update_send); a late loop (a busy FC, SITL on a loaded host) sends a bucket late and the "
             f"schedule restarts from then; and every stream goes 4x slower while the FC sends a parameter list, "
-            f"mission or FTP on this link (a ground station sharing it)")
+            f"mission or FTP on this link (a ground station sharing it)"), "FC busy (scheduler)"
+
+
+def _rate(hz: float) -> str:
+    """A rate in a few characters: ``48``, ``9.8``."""
+    return f"{hz:.0f}" if hz >= 10 else f"{hz:.1f}"
 
 
 def stream_checks(obs: Observation, requested: Mapping[int, float]) -> list[Result]:
@@ -100,7 +113,9 @@ def stream_checks(obs: Observation, requested: Mapping[int, float]) -> list[Resu
             out.append(Result(check, "ok", found, expected))
         else:
             status: Status = "FAIL" if ratio < FAIL_RATIO else "warn"
-            out.append(Result(check, status, found, expected, _explain(stream, achieved, obs, requested)))
+            fix, brief = _explain(stream, achieved, obs, requested)
+            out.append(Result(check, status, found, expected, fix,
+                              brief=f"{stream.name} {_rate(achieved)}/{shown(stream.requested_hz)}Hz, {brief}"))
     return out
 
 
@@ -118,7 +133,8 @@ def origin_check(obs: Observation, cfg: Config) -> Result:
         return Result("origin", "ok", found, expected)
     return Result("origin", "FAIL", f"{found}: another origin (a ground station or another companion set it)",
                   expected, "reboot the flight controller (ArduPilot keeps its origin until it reboots), then start "
-                  "quadlocd; or make [origin] this one if it is the site's")
+                  "quadlocd; or make [origin] this one if it is the site's",
+                  brief="FC origin is not [origin]; reboot FC")
 
 
 def time_check(obs: Observation) -> Result:
@@ -158,12 +174,13 @@ def extnav_check(obs: Observation) -> Result:
     if not using:
         return Result("extnav", "FAIL", found + ", not used", expected,
                       "fix the parameter failures above (VISO_TYPE, EK3_SRC1_POSXY, AHRS_EKF_TYPE, ...), reboot the "
-                      "flight controller; the origin must be set")
+                      "flight controller; the origin must be set", brief="EKF ignores our estimate; fix VISO/EK3")
     if obs.local_position is not None and obs.vision_position is not None:
         gap = math.dist(obs.local_position, obs.vision_position)
         if gap > POSITION_AGREEMENT_M:
             return Result("extnav", "FAIL", f"{found}; LOCAL_POSITION_NED {gap:.2f} m from our estimate", expected,
-                          "check VISO_POS_*, VISO_SCALE and the origin: the EKF reads our estimate elsewhere")
+                          "check VISO_POS_*, VISO_SCALE and the origin: the EKF reads our estimate elsewhere",
+                          brief=f"EKF {_rate(gap)}m off ours; check VISO_POS/origin")
         found += f"; LOCAL_POSITION_NED within {gap:.2f} m"
     return Result("extnav", "ok", found, expected)
 

@@ -33,6 +33,7 @@ class Result:
     """One check: its ``status``, what was ``found``, what was ``expected``, the exact ``fix`` ("" when ok).
 
     ``set_param``: (name, value) that ``--fix`` sets with PARAM_SET, None where no parameter fixes it.
+    ``brief``: the fix in a few words, for the daemon's 50-character STATUSTEXT ("" where ``set_param`` says it).
     """
 
     check: str
@@ -41,6 +42,7 @@ class Result:
     expected: str
     fix: str = ""
     set_param: tuple[str, float] | None = None
+    brief: str = ""
 
     def as_dict(self) -> dict[str, object]:
         """The JSON form."""

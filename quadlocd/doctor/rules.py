@@ -15,7 +15,7 @@ from typing import Final
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from quadlocd.doctor.observation import Observation
-from quadlocd.doctor.results import Result, Status, param_fix, shown
+from quadlocd.doctor.results import Result, Status, needs_reboot, param_fix, shown
 
 EXTNAV: Final = 6
 """EK3_SRCn_* value ExternalNav."""
@@ -66,7 +66,9 @@ def _judge(name: str, value: float, good: bool, expected: str, why: str, want: f
            severity: Status = "FAIL") -> Result:
     if good:
         return Result(f"param {name}", "ok", shown(value), expected)
-    return Result(f"param {name}", severity, f"{shown(value)}: {why}", expected, param_fix(name, want), (name, want))
+    reboot = " +reboot" if needs_reboot(name) else ""
+    return Result(f"param {name}", severity, f"{shown(value)}: {why}", expected, param_fix(name, want), (name, want),
+                  f"{name} {shown(value)}, set {shown(want)}{reboot}")
 
 
 @dataclass(frozen=True)

@@ -21,9 +21,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from quadlocd.config import Config
 from quadlocd.core.errors import DeviceGoneError
 from quadlocd.devices.autopilot import AutopilotLink
-from quadlocd.doctor.checks import mavlink_channel, stream_rate_names
+from quadlocd.doctor.checks import EXTNAV_RATES_HZ, mavlink_channel, stream_rate_names
 from quadlocd.doctor.observation import Observation, StreamStats
-from quadlocd.doctor.param_client import ParamClient
+from quadlocd.doctor.param_client import Param, ParamClient
 from quadlocd.doctor.results import Result, needs_reboot
 from quadlocd.doctor.rules import parameter_names
 from quadlocd.io import clock
@@ -38,11 +38,18 @@ ORIGIN_ASK_S: Final = 1.0
 """Ask for GPS_GLOBAL_ORIGIN this often until it comes, s."""
 TIMESYNC_HZ: Final = 4.0
 """TIMESYNC requests per second (the daemon: 1): enough round trips in a short observation."""
-EXTRA_RATES_HZ: Final = {mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT: 2.0,
-                         mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 4.0}
-"""Requested for the external-navigation check only (not part of the daemon's streams or budget), Hz."""
 HEARTBEAT_HZ: Final = 1.0
 """ArduPilot's HEARTBEAT rate, Hz."""
+
+
+async def read_parameters(client: ParamClient, fc_serial: int | None) -> dict[str, Param | None]:
+    """Every parameter the checks read (None: absent on this firmware), the stream-rate ones of the link's MAVLink
+    channel included once ``fc_serial`` makes it known. The doctor's session and the daemon both read with this."""
+    params = await client.read_many(parameter_names(fc_serial))
+    channel = mavlink_channel(Observation(params=params, fc_serial=fc_serial))
+    if channel is not None:
+        params.update(await client.read_many(stream_rate_names(channel)))
+    return params
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,7 +82,7 @@ class DoctorSession:
         self.requested_hz = requested_hz
         self.fc_serial = fc_serial
         self.link = AutopilotLink(m.url, m.baud, m.system_id, m.component_id, self._on_message, signing_key,
-                                  rates_hz={**requested_hz, **EXTRA_RATES_HZ}, timesync_hz=TIMESYNC_HZ)
+                                  rates_hz={**requested_hz, **EXTNAV_RATES_HZ}, timesync_hz=TIMESYNC_HZ)
         self.params = ParamClient(self.link)
         self._heartbeat: asyncio.Event | None = None
         self._task: asyncio.Task[None] | None = None
@@ -136,10 +143,7 @@ class DoctorSession:
     async def observe(self, duration_s: float) -> Observation:
         """Read the parameters, then count the streams for ``duration_s`` while asking for the origin."""
         obs = self._obs
-        obs.params.update(await self.params.read_many(parameter_names(self.fc_serial)))
-        channel = mavlink_channel(obs)
-        if channel is not None:
-            obs.params.update(await self.params.read_many(stream_rate_names(channel)))
+        obs.params.update(await read_parameters(self.params, self.fc_serial))
         loop = asyncio.get_running_loop()
         deadline = loop.time() + RATE_ACK_WAIT_S
         while any(r is None for r in self.link.rate_results.values()) and loop.time() < deadline:
