@@ -9,7 +9,9 @@ recent heading updates refused), and whether the flight controller is being fed.
 reckoning it adds, every :data:`TRUST_REPORT_S`, the elapsed time, the expected horizontal
 error (1 sigma from the covariance) and the *trust horizon*: the time until that sigma
 reaches the sender's limit at its current growth rate. The daemon logs each notice and
-sends it as STATUSTEXT (texts are kept within one 50-character STATUSTEXT).
+sends it as STATUSTEXT (texts are kept within one 50-character STATUSTEXT). :meth:`HealthMonitor.graph_values`
+gives the mode, horizontal sigma and trust horizon the daemon sends as NAMED_VALUE_FLOAT for the ground
+station's graphs.
 """
 
 from __future__ import annotations
@@ -42,6 +44,13 @@ MAG_WINDOW = 10
 
 # MAV_SEVERITY
 CRITICAL, ERROR, WARNING, NOTICE, INFO = 2, 3, 4, 5, 6
+
+MODE_CODES: dict[Mode, int] = {Mode.ALIGNING: 0, Mode.AIDED: 1, Mode.DEAD_RECKONING: 2}
+"""``QL_MODE`` of each mode (docs/daemon.md); :data:`NO_SOLUTION` when there is no current solution."""
+NO_SOLUTION = -1
+"""``QL_MODE`` with no solution, or none newer than the caller's age limit (IMU lost, pipeline stalled)."""
+NOT_LIMITED = -1.0
+"""``QL_TRUST`` when the trust horizon does not apply: not dead reckoning, or the sigma not growing."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -167,6 +176,18 @@ class HealthMonitor:
         if rate <= 0.0:
             return math.inf
         return max(0.0, (self.max_position_std_m - std_h) / rate)
+
+    def graph_values(self, now: float, max_age_s: float) -> list[tuple[str, float]]:
+        """NAMED_VALUE_FLOAT name -> value at estimation time ``now`` (s): ``QL_MODE`` (:data:`MODE_CODES`),
+        ``QL_HSIG`` the horizontal sigma (m) and ``QL_TRUST`` the trust horizon (s, :data:`NOT_LIMITED` when it
+        does not apply) of the latest solution; ``QL_MODE`` alone when there is none within ``max_age_s``."""
+        sol = self.solution
+        if sol is None or now - sol.t > max_age_s:
+            return [("QL_MODE", NO_SOLUTION)]
+        std_h = math.sqrt(max(float(sol.P[0, 0] + sol.P[1, 1]), 0.0))
+        horizon = self.trust_horizon_s(std_h) if sol.mode is Mode.DEAD_RECKONING else math.inf
+        return [("QL_MODE", MODE_CODES[sol.mode]), ("QL_HSIG", std_h),
+                ("QL_TRUST", horizon if math.isfinite(horizon) else NOT_LIMITED)]
 
     def _trust(self, t: float, std_h: float) -> Notice:
         dr = t - (self._dr_since if self._dr_since is not None else t)

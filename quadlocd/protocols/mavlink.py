@@ -421,3 +421,16 @@ def build_command_long_do_set_home(target_system: int, target_component: int, la
         target_system, target_component, mavlink2.MAV_CMD_DO_SET_HOME, 0,
         0.0, 0.0, 0.0, 0.0, float(lat_deg), float(lon_deg), float(alt_m),
     )
+
+
+NAMED_VALUE_NAME_LEN = 10
+"""Characters of a NAMED_VALUE_FLOAT name (``char name[10]``)."""
+
+
+def build_named_value_float(time_boot_ms: int, name: str, value: float) -> MavMessage:
+    """NAMED_VALUE_FLOAT: ``name`` (ASCII, at most 10 characters), ``value``; ``time_boot_ms`` is the sender's
+    boot clock, ms (wrapped to uint32; 0 when unknown)."""
+    raw = name.encode("ascii")
+    if not 0 < len(raw) <= NAMED_VALUE_NAME_LEN:
+        raise ValueError(f"a NAMED_VALUE_FLOAT name has 1..{NAMED_VALUE_NAME_LEN} characters, got {name!r}")
+    return mavlink2.MAVLink_named_value_float_message(time_boot_ms % 2**32, raw, float(value))

@@ -120,3 +120,18 @@ def test_output_stop_and_start_are_said_once_with_the_reason() -> None:
     assert stop[0].text == "QL: not sending: position uncertain (2.3 m)"
     assert h.output("position uncertain (2.4 m)") == []
     assert math.isinf(h.trust_horizon_s(0.5))
+
+
+def test_graph_values_mode_codes_sigma_and_the_trust_horizon_where_it_applies() -> None:
+    h = HealthMonitor({Source.IMU}, max_position_std_m=2.0)
+    assert h.graph_values(0.0, 0.65) == [("QL_MODE", -1)]  # no solution yet
+    h.solution_out(sol(1.0, Mode.ALIGNING))
+    assert h.graph_values(1.1, 0.65)[0] == ("QL_MODE", 0)
+    h.solution_out(sol(2.0, Mode.AIDED, std_h=0.03))
+    (_, mode), (_, hsig), (_, trust) = h.graph_values(2.1, 0.65)
+    assert (mode, trust) == (1, -1.0) and math.isclose(hsig, 0.03)
+    for k in range(6):  # the sigma grows 0.1 m/s from 1.0 m: at 1.5 m, 5 s to the 2 m limit
+        h.solution_out(sol(3.0 + k, Mode.DEAD_RECKONING, std_h=1.0 + 0.1 * k, since=1.0 + k))
+    (_, mode), (_, hsig), (_, trust) = h.graph_values(8.1, 0.65)
+    assert mode == 2 and math.isclose(hsig, 1.5) and math.isclose(trust, 5.0)
+    assert h.graph_values(9.0, 0.65) == [("QL_MODE", -1)]  # the solution is older than the limit: IMU lost

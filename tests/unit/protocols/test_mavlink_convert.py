@@ -224,3 +224,12 @@ def test_new_mav() -> None:
     assert (mav.srcSystem, mav.srcComponent, mav.robust_parsing, mav.file) == (17, 197, True, None)
     packet = mv.build_heartbeat_companion().pack(mav)
     assert packet[0] == 0xFD and (packet[5], packet[6]) == (17, 197)
+
+
+def test_named_value_names_fit_the_field() -> None:
+    mav = mv.new_mav(1, 197)
+    packet = bytes(mv.build_named_value_float(2**32 + 5, "QL_TRUST", -1.0).pack(mav))
+    (msg,) = mv.new_mav(0, 0).parse_buffer(packet)
+    assert (msg.name, msg.value, msg.time_boot_ms) == ("QL_TRUST", -1.0, 5)
+    with pytest.raises(ValueError, match=r"1\.\.10 characters"):
+        mv.build_named_value_float(0, "QL_TOO_LONG", 0.0)
