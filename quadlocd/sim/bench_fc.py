@@ -50,6 +50,26 @@ _IDLE_FLAGS: Final = mavlink2.EKF_ATTITUDE | mavlink2.EKF_POS_VERT_ABS | mavlink
 _HEARTBEAT_S: Final = 1.0
 
 
+def extnav_configured(params: FakeParameters) -> bool:
+    """Whether the parameters let the EKF fuse VISION_POSITION_ESTIMATE: AHRS_EKF_TYPE 3, EK3_ENABLE 1, VISO_TYPE not
+    0 and EK3_SRC1_POSXY 6 as booted, VISO_QUAL_MIN <= 0 now (an estimate and an origin are needed as well)."""
+    boot, now = params.boot, params.values
+    return (boot.get("AHRS_EKF_TYPE") == 3 and boot.get("EK3_ENABLE") == 1 and boot.get("VISO_TYPE", 0) != 0
+            and boot.get("EK3_SRC1_POSXY") == 6 and now.get("VISO_QUAL_MIN", 0) <= 0)
+
+
+def ekf_status_report(using: bool) -> Any:
+    """EKF_STATUS_REPORT of an EKF that fuses our estimates (absolute position), or of one that does not."""
+    return mavlink2.MAVLink_ekf_status_report_message(_USING_FLAGS if using else _IDLE_FLAGS, 0.1, 0.1, 0.1, 0.1,
+                                                      0.0, 0.0)
+
+
+def local_position_ned(time_boot_ms: int, estimate: Any | None) -> Any:
+    """LOCAL_POSITION_NED: the position of ``estimate`` (the last VISION_POSITION_ESTIMATE fused), else 0, 0, 0."""
+    x, y, z = (estimate.x, estimate.y, estimate.z) if estimate is not None else (0.0, 0.0, 0.0)
+    return mavlink2.MAVLink_local_position_ned_message(time_boot_ms, x, y, z, 0.0, 0.0, 0.0)
+
+
 class _Protocol(asyncio.DatagramProtocol):
     def __init__(self, on_data: Callable[[bytes], None]) -> None:
         self.on_data = on_data
@@ -103,11 +123,8 @@ class BenchFlightController:
 
     def using_extnav(self) -> bool:
         """Whether the EKF fuses our estimates now (module docstring)."""
-        boot, now = self.params.boot, self.params.values
-        configured = (boot.get("AHRS_EKF_TYPE") == 3 and boot.get("EK3_ENABLE") == 1 and boot.get("VISO_TYPE", 0) != 0
-                      and boot.get("EK3_SRC1_POSXY") == 6 and now.get("VISO_QUAL_MIN", 0) <= 0)
         recent = self._last_vision is not None and time.monotonic() - self._last_vision[0] < EXTNAV_TIMEOUT_S
-        return configured and recent and self.origin is not None
+        return extnav_configured(self.params) and recent and self.origin is not None
 
     # -- running ---------------------------------------------------------------------------------
 
@@ -158,11 +175,8 @@ class BenchFlightController:
             return mavlink.build_extended_sys_state(LandedState.ON_GROUND)
         using = self.using_extnav()
         if msg_id == mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
-            return mavlink2.MAVLink_ekf_status_report_message(_USING_FLAGS if using else _IDLE_FLAGS,
-                                                              0.1, 0.1, 0.1, 0.1, 0.0, 0.0)
-        position = self._last_vision[1] if using and self._last_vision is not None else None
-        x, y, z = (position.x, position.y, position.z) if position is not None else (0.0, 0.0, 0.0)
-        return mavlink2.MAVLink_local_position_ned_message(ms, x, y, z, 0.0, 0.0, 0.0)
+            return ekf_status_report(using)
+        return local_position_ned(ms, self._last_vision[1] if using and self._last_vision is not None else None)
 
     def _send(self, msg: Any) -> None:
         self.sent[msg.get_type()] = self.sent.get(msg.get_type(), 0) + 1

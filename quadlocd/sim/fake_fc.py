@@ -19,7 +19,10 @@ silence the link both ways.
 
 It also speaks the parameter protocol (:attr:`FakeFlightController.params`, an ArduPilot-like table whose
 saved values survive its reboots), and ``stream_caps_hz`` (message name -> highest rate) makes it
-under-deliver a stream, as a link short of bandwidth does.
+under-deliver a stream, as a link short of bandwidth does. EKF_STATUS_REPORT and LOCAL_POSITION_NED go out
+at the interval a SET_MESSAGE_INTERVAL asked (until a reboot), as the bench FC sends them
+(:mod:`quadlocd.sim.bench_fc`): the EKF uses our estimates when the parameters, as booted, say so, an origin
+is set and an estimate came within 0.3 s; the NAMED_VALUE_FLOATs the daemon sends are kept in ``named_values``.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from quadlocd.io.clock import ScaledClock
 from quadlocd.protocols import mavlink
+from quadlocd.sim.bench_fc import EXTNAV_TIMEOUT_S, ekf_status_report, extnav_configured, local_position_ned
 from quadlocd.sim.fake_params import FakeParameters
 from quadlocd.sim.recording import (
     FC_ATTITUDE,
@@ -52,6 +56,8 @@ from quadlocd.sim.recording import (
 )
 from quadlocd.sim.simulate import Flight
 
+_EKF_MESSAGES = frozenset({mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED})
+"""Sent only at a requested interval (not part of the simulated flight's stream)."""
 _KIND_NAMES = {FC_IMU: "RAW_IMU", FC_BARO: "SCALED_PRESSURE", FC_ATTITUDE: "ATTITUDE", FC_HEARTBEAT: "HEARTBEAT",
                FC_SYSTEM_TIME: "SYSTEM_TIME", FC_LANDED: "EXTENDED_SYS_STATE"}
 MIN_VISION_INTERVAL_S = 0.020
@@ -75,6 +81,7 @@ class FcLog:
     statustext: list[Received] = field(default_factory=list)
     commands: list[Received] = field(default_factory=list)
     origins: list[Received] = field(default_factory=list)
+    named_values: list[Received] = field(default_factory=list)
     heartbeats: int = 0
     timesync_answered: int = 0
     too_close: int = 0
@@ -131,6 +138,7 @@ class FakeFlightController:
         self._server: asyncio.Server | None = None
         self._reader_task: asyncio.Task[None] | None = None
         self._last_vision_t: float | None = None
+        self._ekf_sent: dict[int, float] = {}  # message id -> flight time of its last send
         # The whole stream packed now, before the flight clock runs: packing takes a while (~30 µs a message),
         # and a stream that started after it would go out as one burst of everything due meanwhile, seconds
         # of messages at once, which no FC sends (it overflowed the daemon's receive buffer at the start).
@@ -183,6 +191,7 @@ class FakeFlightController:
                     next_reboot += 1
                     self.origin = None
                     self.message_intervals.clear()
+                    self._ekf_sent.clear()
                     self.params.reboot()
                     self.log.reboots += 1
                     if self.tcp:  # SITL closes its sockets, and listens again once booted
@@ -196,6 +205,8 @@ class FakeFlightController:
                         self.log.sent[names[k]] += 1
                         self._sendto(packets[k])
                     k += 1
+                if not self._silent(now):
+                    self._send_ekf(now)
                 if k < len(sends):
                     await asyncio.sleep(max(0.0, clock.wall_delay(sends[k][0] - self.flight_time())))
         finally:
@@ -203,6 +214,27 @@ class FakeFlightController:
             if self._transport is not None:
                 self._transport.close()
                 self._transport = None
+
+    def using_extnav(self, t: float) -> bool:
+        """Whether the EKF fuses our estimates at flight time ``t`` (module docstring)."""
+        vision = self.log.vision
+        recent = bool(vision) and t - (vision[-1].t - self._start_unix) < EXTNAV_TIMEOUT_S
+        return recent and self.origin is not None and extnav_configured(self.params)
+
+    def _send_ekf(self, t: float) -> None:
+        """EKF_STATUS_REPORT and LOCAL_POSITION_NED at flight time ``t``, where requested and due."""
+        for msg_id in _EKF_MESSAGES.intersection(self.message_intervals):
+            interval = self.message_intervals[msg_id] * 1e-6
+            last = self._ekf_sent.get(msg_id)
+            if interval <= 0 or (last is not None and t - last < interval):
+                continue
+            self._ekf_sent[msg_id] = t if last is None or t - last > 2 * interval else last + interval
+            using = self.using_extnav(t)
+            if msg_id == mavlink2.MAVLINK_MSG_ID_EKF_STATUS_REPORT:
+                self._send(ekf_status_report(using))
+            else:
+                self._send(local_position_ned(int(self.boot_s(t) * 1e3),
+                                              self.log.vision[-1].msg if using else None))
 
     def _within_cap(self, name: str, t: float, last_sent: dict[str, float]) -> bool:
         """Whether a ``name`` message due at flight time ``t`` (s) stays within its cap (and count it sent)."""
@@ -314,6 +346,8 @@ class FakeFlightController:
             log.speed.append(Received(t, msg))
         elif name == "STATUSTEXT":
             log.statustext.append(Received(t, msg))
+        elif name == "NAMED_VALUE_FLOAT":
+            log.named_values.append(Received(t, msg))
 
     def _send_origin(self, t: float) -> None:
         """GPS_GLOBAL_ORIGIN with the origin this boot took (unless a lost reply is simulated)."""

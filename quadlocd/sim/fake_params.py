@@ -54,6 +54,41 @@ _COMMON: Final[dict[str, tuple[int, float]]] = {
 }
 
 
+EXTERNALNAV_PARM: Final = """\
+SERIAL2_PROTOCOL 2
+SERIAL2_BAUD 921
+BRD_SER2_RTSCTS 0
+AHRS_EKF_TYPE 3
+EK3_ENABLE 1
+EK2_ENABLE 0
+VISO_TYPE 1
+VISO_POS_X 0
+VISO_POS_Y 0
+VISO_POS_Z 0
+VISO_SCALE 1
+VISO_DELAY_MS 10
+VISO_POS_M_NSE 0.05
+VISO_YAW_M_NSE 0.05
+VISO_VEL_M_NSE 0.1
+VISO_QUAL_MIN 0
+EK3_SRC1_POSXY 6
+EK3_SRC1_VELXY 6
+EK3_SRC1_POSZ 1
+EK3_SRC1_VELZ 6
+EK3_SRC1_YAW 6
+GPS1_TYPE 0
+COMPASS_ENABLE 1
+COMPASS_USE 0
+COMPASS_USE2 0
+COMPASS_USE3 0
+ARMING_CHECK 1043958
+FS_EKF_ACTION 1
+FS_EKF_THRESH 0.8
+"""
+"""The values of ``configs/ardupilot-externalnav.parm`` (which an installed package does not have; a test keeps the
+two equal): the simulated vehicle's FC is set up with them (:class:`quadlocd.sim.harness.Harness`)."""
+
+
 def _table(firmware: Firmware) -> dict[str, tuple[int, float]]:
     """Name -> (MAV_PARAM_TYPE, default) for ``firmware``."""
     table = dict(_COMMON)

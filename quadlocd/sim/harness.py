@@ -38,6 +38,7 @@ from quadlocd.io.clock import ScaledClock
 from quadlocd.io.i2c import Bus
 from quadlocd.sim.fake_devices import FakeHedgehog, FakeSfm3000Bus
 from quadlocd.sim.fake_fc import FakeFlightController, FcLog
+from quadlocd.sim.fake_params import EXTERNALNAV_PARM, FakeParameters
 from quadlocd.sim.recording import RecordStats, marvelmind_stream
 from quadlocd.sim.scenario import Scenario, load_scenario
 from quadlocd.sim.simulate import Flight, installation_config, simulate_flight
@@ -80,14 +81,17 @@ class Harness:
     use ``speedup`` 1); ``wall_t0``: the UNIX wall time at which the flight starts (the harness clock
     counts on ``time.time()``, to be shared with a daemon in another process); ``drop_origin_replies``: the
     fake FC loses its first so many GPS_GLOBAL_ORIGIN replies; ``fc_tcp``: the fake FC serves TCP (as SITL does),
-    the daemon connects to it."""
+    the daemon connects to it; ``fc_params``: the fake FC's parameters (default: ArduCopter's with
+    configs/ardupilot-externalnav.parm loaded, a vehicle set up for quadlocd); ``fc_stream_caps_hz``: message
+    name -> the highest rate the fake FC sends it at (an under-delivered stream)."""
 
     def __init__(self, scenario: Scenario | str, seed: int, workdir: Path, *, speedup: float = 4.0,
                  duration_s: float | None = None, faults: HarnessFaults | None = None,
                  signing_key: bytes | None = None, flow: bool = True, port: int | None = None,
                  flow_calibration: tuple[float, float] | None = None, flight: Flight | None = None,
                  wall_clock: bool = False, wall_t0: float | None = None, drop_origin_replies: int = 0,
-                 fc_tcp: bool = False) -> None:
+                 fc_tcp: bool = False, fc_params: FakeParameters | None = None,
+                 fc_stream_caps_hz: dict[str, float] | None = None) -> None:
         self.scenario = load_scenario(scenario) if isinstance(scenario, str) else scenario
         self.seed = seed
         self.workdir = workdir
@@ -100,6 +104,8 @@ class Harness:
         self.wall_t0 = wall_t0
         self.drop_origin_replies = drop_origin_replies
         self.fc_tcp = fc_tcp
+        self.fc_params = fc_params if fc_params is not None else FakeParameters(parm_texts=[EXTERNALNAV_PARM])
+        self.fc_stream_caps_hz = fc_stream_caps_hz
         self.port = (free_tcp_port() if fc_tcp else free_udp_port()) if port is None else port
         self.flight: Flight = simulate_flight(self.scenario, seed) if flight is None else flight
         end = float(self.flight.truth.t[-1])
@@ -138,7 +144,7 @@ class Harness:
         # The FC's stream is packed before the flight clock starts (it would otherwise start with a burst).
         fc = FakeFlightController(self.flight, self.port, t_end_s=self.duration_s, signing_key=self.signing_key,
                                   link_loss=self.faults.fc_link_loss, drop_origin_replies=self.drop_origin_replies,
-                                  tcp=self.fc_tcp)
+                                  tcp=self.fc_tcp, params=self.fc_params, stream_caps_hz=self.fc_stream_caps_hz)
         self.fc, self.fc_log = fc, fc.log
         rng = np.random.default_rng(np.random.SeedSequence(self.seed).spawn(4)[3])
         reads = marvelmind_stream(self.scenario, self.flight.sensors, rng, RecordStats())

@@ -13,7 +13,7 @@ from quadlocd.doctor import checks, rules
 from quadlocd.doctor.observation import Observation, StreamStats
 from quadlocd.doctor.param_client import Param
 from quadlocd.doctor.results import needs_reboot
-from quadlocd.sim.fake_params import FakeParameters, parse_parm
+from quadlocd.sim.fake_params import EXTERNALNAV_PARM, FakeParameters, parse_parm
 
 PARM = Path(__file__).resolve().parents[3] / "configs" / "ardupilot-externalnav.parm"
 CFG = Config()
@@ -175,3 +175,8 @@ def test_checks_run_on_a_config_from_a_dict():
     cfg = config_from_dict({"origin": {"lat_deg": 1.0, "lon_deg": 2.0, "alt_m": 3.0}})
     names = [r.check for r in checks.all_checks(_obs(), cfg, requested_rates(cfg))]
     assert names[0] == "param SERIAL2_PROTOCOL" and names[-3:] == ["origin", "time", "extnav"]
+
+
+def test_the_simulated_vehicle_is_set_up_with_the_shipped_parm() -> None:
+    """The harness's fake FC loads EXTERNALNAV_PARM (an installed package has no configs/): the same values."""
+    assert parse_parm(EXTERNALNAV_PARM) == parse_parm(PARM.read_text())
