@@ -3,8 +3,10 @@
 config -> device sessions (flight controller, Marvelmind, SFM3000) -> the recorder and the
 shared pipeline (:mod:`quadlocd.pipeline.run`, exactly as replay runs it) -> output predictor
 -> VISION_POSITION_ESTIMATE / VISION_SPEED_ESTIMATE to the flight controller, STATUSTEXT and
-log lines for every transition (:mod:`quadlocd.pipeline.health`), a periodic health summary,
-and systemd notifications.
+log lines for every transition (:mod:`quadlocd.pipeline.health`), the doctor's checks of the flight
+controller at each connection and reboot and continuously (:mod:`quadlocd.doctor.live`), the mode,
+horizontal sigma and trust horizon as NAMED_VALUE_FLOAT at 1 Hz, a periodic health summary, and systemd
+notifications.
 
 Everything the pipeline sees is recorded first, in the same order: FC messages as received,
 our own packets as sent (the TIMESYNC requests feed the FC clock estimate in replay as live),
@@ -48,6 +50,9 @@ from quadlocd.core.outputs import AidStatus, NavSolution
 from quadlocd.devices.autopilot import AutopilotLink
 from quadlocd.devices.marvelmind import MarvelmindSession
 from quadlocd.devices.sfm3000 import Sfm3000Session
+from quadlocd.doctor.checks import EXTNAV_RATES_HZ, origin_check
+from quadlocd.doctor.live import FcChecks
+from quadlocd.doctor.observation import Observation
 from quadlocd.estimation.predictor import OutputPredictor
 from quadlocd.io import clock
 from quadlocd.io.i2c import Bus, open_bus
@@ -70,6 +75,8 @@ HOUSEKEEPING_S: Final = 0.1
 """Period of the health checks, wall s."""
 LATENCY_SAMPLES: Final = 20_000
 """Latency samples kept (the newest, in a preallocated ring: memory stays flat), for the p50/p99 figures."""
+GRAPH_HZ: Final = 1.0
+"""NAMED_VALUE_FLOAT (``QL_MODE``, ``QL_HSIG``, ``QL_TRUST``) sends per second, on the estimation clock."""
 
 
 def load_signing_key(path: str) -> bytes | None:
@@ -115,6 +122,8 @@ class DaemonStats:
     origin_mismatch: int = 0
     """Times the FC reported an origin other than ours."""
     statustexts: int = 0
+    graph_sends: int = 0
+    """NAMED_VALUE_FLOAT datagrams sent (each with every value)."""
     notices: Counter[str] = field(default_factory=Counter)
     latencies_s: np.ndarray = field(default_factory=lambda: np.zeros(LATENCY_SAMPLES))
     latency_count: int = 0
@@ -167,9 +176,12 @@ class Daemon:
         self.health = HealthMonitor(expected, out.max_position_std_m)
         self.link = AutopilotLink(
             cfg.mavlink.url, cfg.mavlink.baud, cfg.mavlink.system_id, cfg.mavlink.component_id,
-            self._on_fc_message, key, rates_hz=requested_rates(cfg), on_sent=self._on_sent,
+            self._on_fc_message, key, rates_hz={**requested_rates(cfg), **EXTNAV_RATES_HZ}, on_sent=self._on_sent,
             on_fc_reboot=self._on_fc_reboot, on_link_up=self._on_link_up,
         )
+        self.checks = FcChecks(cfg, self.link, requested_rates(cfg), self._notify)
+        """The doctor's checks on this link (parameters, origin, streams, external navigation)."""
+        self._next_graph = 0.0
         self.marvelmind = MarvelmindSession(cfg.marvelmind.port, cfg.marvelmind.baud, self._on_marvelmind_bytes,
                                             _ignore, cfg.marvelmind.latency_ms * 1e-3, decode=False,
                                             decoder=self.pipeline.decoder.marvelmind) \
@@ -213,6 +225,8 @@ class Daemon:
         self._arrival_monotonic = time.monotonic()
         t = self._stamp(t)
         self._record(t, raw)
+        if msg.get_srcComponent() == self.link.fc_component_id and msg.get_srcSystem() == self.cfg.mavlink.system_id:
+            self.checks.on_message(t, msg)
         if msg.get_type() == "GPS_GLOBAL_ORIGIN" and not self._origin_confirmed:
             self._fc_origin(msg)
         self.pipeline.feed_packet(t, raw)  # as replay feeds the recorded packet (False: a type it does not read)
@@ -223,15 +237,16 @@ class Daemon:
         if msg.get_srcSystem() != self.cfg.mavlink.system_id or msg.get_srcComponent() != self.link.fc_component_id:
             return
         self._origin_confirmed = True
-        self._origin_ours = (msg.latitude, msg.longitude, msg.altitude) == self._origin_e7
+        check = origin_check(Observation(origin=(msg.latitude, msg.longitude, msg.altitude)), self.cfg)
+        self._origin_ours = check.status == "ok"
         fields = {"lat": msg.latitude * 1e-7, "lon": msg.longitude * 1e-7, "alt_m": msg.altitude * 1e-3}
         if self._origin_ours:
             self.stats.origin_confirmed += 1
             _log.info("flight controller origin set", **fields)
             return
         self.stats.origin_mismatch += 1
-        self._notify(Notice(2, "QL: FC origin is not [origin]; reboot FC", "flight controller origin differs",
-                            {**fields, "expected": self._origin_e7}))
+        self._notify(Notice(2, f"QL: {check.brief}", "flight controller origin differs",
+                            {**fields, "expected": self._origin_e7, "fix": check.fix}))
 
     def _origin_message(self) -> mavlink.MavMessage:
         o = self.cfg.origin
@@ -266,8 +281,10 @@ class Daemon:
         self.pipeline.feed_device(t, PAYLOAD_SFM3000, raw3)
 
     def _on_link_up(self) -> None:
-        """A (new) connection found the FC: it may have rebooted meanwhile, so ask for its origin again."""
+        """A (new) connection found the FC: it may have rebooted meanwhile, so ask for its origin again and check
+        its parameters."""
         self._forget_origin()
+        self.checks.new_episode()
 
     def _forget_origin(self) -> None:
         self._origin_confirmed = False
@@ -277,6 +294,7 @@ class Daemon:
 
     def _on_fc_reboot(self, reason: str) -> None:
         self._forget_origin()
+        self.checks.new_episode()
         self._notify(Notice(4, "QL: FC rebooted, resending origin", "flight controller reboot", {"reason": reason}))
 
     # -- pipeline outputs -------------------------------------------------------------------
@@ -308,6 +326,8 @@ class Daemon:
             return
         self.stats.vision_sent += 1
         self.stats.add_latency(time.monotonic() - self._arrival_monotonic)
+        vpe = messages[0]
+        self.checks.sent_estimate(vpe.usec * 1e-6, (vpe.x, vpe.y, vpe.z))
 
     def _on_solution(self, sol: NavSolution, in_outage: bool) -> None:
         del in_outage
@@ -363,6 +383,25 @@ class Daemon:
         except DeviceGoneError:
             pass
 
+    def _graph(self, now: float) -> None:
+        """NAMED_VALUE_FLOAT at :data:`GRAPH_HZ` (estimation time ``now``, s): mode, horizontal sigma, trust horizon
+        (:meth:`HealthMonitor.graph_values`), stamped with the FC's boot clock as we estimate it (0 before that)."""
+        if now < self._next_graph or not self.link.fc_alive:
+            return
+        period = 1.0 / GRAPH_HZ
+        self._next_graph += period  # the cadence kept across the housekeeping loop's coarser steps
+        if self._next_graph <= now:
+            self._next_graph = now + period
+        offset = self.link.offset_s
+        boot_ms = 0 if offset is None else max(0, round((now - offset) * 1e3))
+        max_age_s = self.cfg.output.max_solution_age_s + self.cfg.estimator.fusion_horizon_ms * 1e-3
+        try:
+            self.link.send_many([mavlink.build_named_value_float(boot_ms, name, value)
+                                 for name, value in self.health.graph_values(now, max_age_s)])
+            self.stats.graph_sends += 1
+        except DeviceGoneError:
+            pass
+
     def summary(self) -> dict[str, object]:
         """The health summary: rates, counts, clock, mode, output, devices, recorder."""
         h = self.health
@@ -386,6 +425,7 @@ class Daemon:
             "devices": {k: d.state.value for k, d in devices.items()},
             "recorded": None if self.recorder is None else self.recorder.stats.records,
             "resets": self.pipeline.estimator.reset_counter,
+            "fc_problems": sorted(self.checks.problems.active),
         }
 
     async def _housekeeping(self) -> None:
@@ -398,9 +438,12 @@ class Daemon:
         while True:
             await asyncio.sleep(HOUSEKEEPING_S)
             now = time.monotonic()
-            for notice in self.health.tick(clock.now(), self.pipeline.decoder.heard):
+            t = clock.now()
+            for notice in self.health.tick(t, self.pipeline.decoder.heard):
                 self._notify(notice)
             self._origin()
+            self.checks.tick(t, self.health.sending is True)
+            self._graph(t)
             if not self.ready and self.pipeline.estimator.initialised:
                 self.ready = True
                 self.notifier.notify(READY=1, STATUS="filter initialised")
@@ -428,7 +471,8 @@ class Daemon:
         try:
             async with asyncio.TaskGroup() as group:
                 tasks = [group.create_task(self.link.run(), name="mavlink"),
-                         group.create_task(self._housekeeping(), name="housekeeping")]
+                         group.create_task(self._housekeeping(), name="housekeeping"),
+                         group.create_task(self.checks.run(), name="fc checks")]
                 if self.marvelmind is not None:
                     tasks.append(group.create_task(self.marvelmind.run(), name="marvelmind"))
                 if self.flow is not None:

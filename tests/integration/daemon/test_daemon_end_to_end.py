@@ -11,6 +11,7 @@ import pytest
 
 from quadlocd.core.outputs import NavSolution
 from quadlocd.daemon import Daemon
+from quadlocd.doctor.live import PROBLEM_EVENTS
 from quadlocd.protocols.tlog import TUNNEL_ID, TlogReader, packet_header
 from quadlocd.replay import ReplayRun
 from quadlocd.sim.harness import Harness, VisionReport, vision_report
@@ -127,3 +128,50 @@ def test_the_recording_replays_to_the_same_estimates(flown) -> None:
     pairs = zip(np.flatnonzero(close), idx[close], strict=True)
     diff = np.array([np.linalg.norm(live[i].p_n - replayed[j].p_n) for i, j in pairs])
     assert np.max(diff) < 1e-9  # the same inputs at the same times: the same estimates
+
+
+def test_a_vehicle_set_up_for_quadlocd_passes_the_running_checks_without_a_word(flown) -> None:
+    """The fake FC has configs/ardupilot-externalnav.parm, streams what is asked and fuses our estimates: the
+    daemon's checks run (parameters, every stream, external navigation) and say nothing, 100 s long."""
+    h, daemon, _, _ = flown
+    checks = daemon.checks
+    assert checks.parameter_checks == 1 and checks.values["VISO_TYPE"].value == 1
+    assert checks.problems.reported == {}
+    assert not any(daemon.stats.notices[event] for event in PROBLEM_EVENTS.values())
+    assert {name: r.status for name, r in checks.streams.latest.items()} == dict.fromkeys(
+        ("RAW_IMU", "SCALED_PRESSURE", "ATTITUDE", "SYSTEM_TIME", "EXTENDED_SYS_STATE"), "ok")
+    assert checks.extnav.last is not None and checks.extnav.last.status == "ok"
+    assert "LOCAL_POSITION_NED within" in checks.extnav.last.found
+    assert h.fc.params.sets == 0  # the daemon reads, never sets
+
+
+def test_mode_sigma_and_trust_horizon_reach_the_fc_as_named_values_at_1_hz(flown) -> None:
+    """NAMED_VALUE_FLOAT QL_MODE, QL_HSIG, QL_TRUST once a second (flight time), on the FC's boot clock, with the
+    horizontal sigma of the daemon's own solutions and the trust horizon of its dead reckoning in the outage."""
+    h, _, solutions, _ = flown
+    got: dict[str, list[tuple[float, float, int]]] = {}
+    for r in h.fc_log.named_values:
+        got.setdefault(r.msg.name, []).append((r.t - h.start_unix_s, r.msg.value, r.msg.time_boot_ms))
+    assert set(got) == {"QL_MODE", "QL_HSIG", "QL_TRUST"}
+    t_mode = np.array([t for t, _, _ in got["QL_MODE"]])
+    rate = (len(t_mode) - 1) / (t_mode[-1] - t_mode[0])
+    assert 0.9 <= rate <= 1.1 and 0.75 <= np.median(np.diff(t_mode)) <= 1.25, rate  # (a loaded host stalls some)
+    # time_boot_ms: the FC's boot clock at the send, as the daemon estimates it: its clock at the arrival less the
+    # transport (ms of flight time: a loaded host delays the sped-up run)
+    late_ms = np.array([h.fc.boot_s(t) * 1e3 for t in t_mode]) - [ms for _, _, ms in got["QL_MODE"]]
+    assert np.all(late_ms > -5.0) and np.median(late_ms) < 10.0 and np.all(late_ms < 1000.0), late_ms
+    # QL_HSIG is the horizontal sigma of a solution the daemon had just then (its fusion horizon behind)
+    sol_t = np.array([s.t - h.start_unix_s for s in solutions])
+    sol_std = np.array([math.sqrt(s.P[0, 0] + s.P[1, 1]) for s in solutions])
+    for t, value, _ in got["QL_HSIG"]:
+        recent = (sol_t <= t) & (sol_t >= t - 0.5)
+        assert recent.any()
+        assert sol_std[recent].min() * (1 - 1e-6) <= value <= sol_std[recent].max() * (1 + 1e-6), (t, value)
+    modes = {round(t): v for t, v, _ in got["QL_MODE"]}
+    trust = {round(t): v for t, v, _ in got["QL_TRUST"]}
+    assert {modes[k] for k in range(20, 65) if k in modes} == {1.0}  # aided
+    assert {trust[k] for k in range(20, 65) if k in trust} == {-1.0}  # the trust horizon does not apply
+    in_outage = [k for k in range(OUTAGE[0] + 2, OUTAGE[1]) if k in modes]
+    assert {modes[k] for k in in_outage} == {2.0}  # dead reckoning
+    horizon = np.array([trust[k] for k in in_outage if k in trust])
+    assert len(horizon) >= 5 and np.all(horizon >= 0.0) and np.all(np.diff(horizon) < 0.0), horizon  # running out
