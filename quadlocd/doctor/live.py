@@ -66,9 +66,10 @@ SENT_KEPT_S: Final = 3.0
 """Our estimates are kept this long, for the one matching LOCAL_POSITION_NED's time, s."""
 EVALUATE_S: Final = 1.0
 """Streams and external navigation are judged this often, s."""
-CLOCK_SAMPLES: Final = 3
-"""VISO_DELAY_MS is judged on at least this many TIMESYNC round trips (their smallest) ..."""
-CLOCK_WAIT_S: Final = 10.0
+CLOCK_SAMPLES: Final = 8
+"""VISO_DELAY_MS is judged on at least this many TIMESYNC round trips (their smallest: a few taken while the
+companion starts up run long) ..."""
+CLOCK_WAIT_S: Final = 15.0
 """... waited for at most this long after the parameters were read (wall s; then it is not judged this episode)."""
 PARAM_RETRY_S: Final = 30.0
 """When the FC answered no parameter at all, ask again after this long (wall s)."""

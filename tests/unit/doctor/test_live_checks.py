@@ -176,7 +176,7 @@ class _Link:
         self.fake = fake
         self.sent: list[str] = []
         self.rate_results: dict[int, int | None] = {}
-        self.clock_quality = ClockQuality("timesync", 0.0004, 0.0001, 5, 0.0002)
+        self.clock_quality = ClockQuality("timesync", 0.0004, 0.0001, 10, 0.0002)
         self.checks: FcChecks | None = None
 
     def send(self, msg: mavlink.MavMessage) -> bytes:
