@@ -58,7 +58,12 @@ def test_covariance_grows_in_the_outage_and_shrinks_after_and_no_reset(flown) ->
     after = std[(t > OUTAGE[1] + 5) & (t < OUTAGE[1] + 10)].mean()
     assert at_end > 4 * before
     assert after < at_end / 4
-    assert len(set(report.reset_counter.tolist())) == 1  # unchanged through the 10 s outage
+    # unchanged through the 10 s outage; once more when the first fix after it is fused (docs/daemon.md: EKF3
+    # then resets to the new position instead of gating the step out), within a second of the beacons' return
+    rc = report.reset_counter
+    assert len(set(rc[t < OUTAGE[1]].tolist())) == 1
+    steps = t[1:][np.diff(rc) != 0]
+    assert len(steps) == 1 and OUTAGE[1] <= steps[0] < OUTAGE[1] + 1.0, steps
     # honest: the outage errors are within 3 sigma of the covariance the FC was given
     in_outage = (t >= OUTAGE[0]) & (t < OUTAGE[1])
     assert np.quantile(report.horizontal_error_m[in_outage] / std[in_outage], 0.95) < 3.0
