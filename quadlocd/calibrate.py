@@ -53,7 +53,8 @@ from quadlocd.estimation.magcal import MagCalResult, fit_magnetometer
 from quadlocd.estimation.measurements.body_velocity import sensor_axes
 from quadlocd.estimation.params import EstimatorParams
 from quadlocd.pipeline.decode import RecordingDecoder
-from quadlocd.protocols.tlog import TUNNEL_ID, TlogReader, packet_header
+from quadlocd.protocols.mavlink_wire import TUNNEL_ID, packet_header
+from quadlocd.protocols.tlog import TlogReader
 from quadlocd.replay import ReplayRun
 
 MIN_COVERAGE = 0.5

@@ -56,7 +56,7 @@ from quadlocd.pipeline.health import HealthMonitor, Notice
 from quadlocd.pipeline.recorder import Recorder
 from quadlocd.pipeline.vision import VisionOutput, VisionSettings
 from quadlocd.protocols import mavlink
-from quadlocd.protocols.tlog import (
+from quadlocd.protocols.mavlink_wire import (
     PAYLOAD_MARVELMIND,
     PAYLOAD_SFM3000,
     tunnel_packets,

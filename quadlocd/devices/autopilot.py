@@ -9,9 +9,9 @@ was read and ``raw_bytes`` the packet as received (for the recorder). Every pack
 ``on_sent(time, raw_bytes)``.
 
 Decoding: on a link without signing, the unsigned MAVLink 2 packets of plain types (no array or
-string field: the IMU, barometer, attitude, clock and heartbeat messages) are CRC-checked here
-and decoded by the tlog reader's per-type templates into the objects pymavlink's decoder gives
-(the same attributes), at a third of its cost, as long as a read starts with such packets;
+string field: the IMU, barometer, attitude, clock and heartbeat messages) are CRC-checked and
+decoded by :mod:`~quadlocd.protocols.mavlink_wire`'s per-type templates into the objects
+pymavlink's decoder gives (the same attributes), at a third of its cost, as long as a read starts with such packets;
 everything else (MAVLink 1, other types, damage, whatever follows the first such packet in a
 read, a packet a serial read cut short, and every packet of a signed link, whose signatures
 pymavlink checks) goes to the codec's ``parse_buffer``.
@@ -63,7 +63,6 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Final
 
 import structlog
-from fastcrc.crc16 import mcrf4xx as crc16_mcrf4xx  # MAVLink's X.25 CRC, compiled (a pymavlink dependency)
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -81,7 +80,7 @@ from quadlocd.protocols.mavlink import (
     new_mav,
     source_time_s,
 )
-from quadlocd.protocols.tlog import MAGIC_V2, PlainType, decode_plain, plain_type  # the tlog reader's templates
+from quadlocd.protocols.mavlink_wire import MAGIC_V2, V2_OVERHEAD, crc_ok, decode_plain, packet_msg_id, plain_type
 
 DEFAULT_RATES_HZ: Final[Mapping[int, float]] = {
     mavlink2.MAVLINK_MSG_ID_RAW_IMU: 100.0,
@@ -131,23 +130,7 @@ _FC_CLOCK_MESSAGES: Final = frozenset({
 })
 """Messages whose ``time_usec`` / ``time_boot_ms`` is the FC boot clock (not e.g. GPS UNIX time)."""
 
-_V2_OVERHEAD = 12  # MAVLink 2 header (10) and CRC (2), bytes
-_TEMPLATES: dict[int, tuple[bytes, PlainType] | None] = {}
-"""Message id -> (CRC extra byte, plain type) of the ids decoded by template; None: by pymavlink."""
-
 _log = structlog.get_logger(__name__)
-
-
-def _template(msg_id: int) -> tuple[bytes, PlainType] | None:
-    """The CRC extra byte and plain type of ``msg_id`` (cached), or None for an unknown id or a type with arrays."""
-    try:
-        return _TEMPLATES[msg_id]
-    except KeyError:
-        pass
-    cls = mavlink2.mavlink_map.get(msg_id)
-    plain = None if cls is None else plain_type(msg_id)
-    entry = _TEMPLATES[msg_id] = None if cls is None or plain is None else (bytes((cls.crc_extra,)), plain)
-    return entry
 
 
 def parse_unsigned(mav: MAVLink, data: bytes) -> list[tuple[MavMessage, bytes | None]]:
@@ -161,15 +144,13 @@ def parse_unsigned(mav: MAVLink, data: bytes) -> list[tuple[MavMessage, bytes | 
     pos = 0
     n = len(data)
     if not mav.buf_len():
-        while pos + _V2_OVERHEAD <= n and data[pos] == MAGIC_V2 and not data[pos + 2]:
-            end = pos + _V2_OVERHEAD + data[pos + 1]
-            msg_id = data[pos + 7] | data[pos + 8] << 8 | data[pos + 9] << 16
-            entry = _template(msg_id) if end <= n else None
-            if entry is None or crc16_mcrf4xx(entry[0], crc16_mcrf4xx(data[pos + 1 : end - 2])) \
-                    != data[end - 2] | data[end - 1] << 8:
+        while pos + V2_OVERHEAD <= n and data[pos] == MAGIC_V2 and not data[pos + 2]:
+            end = pos + V2_OVERHEAD + data[pos + 1]
+            wt = plain_type(packet_msg_id(data, pos)) if end <= n else None
+            if wt is None or not crc_ok(data, pos, wt.crc_extra):
                 break
             packet = data[pos:end]
-            out.append((decode_plain(packet, msg_id, entry[1]), packet))
+            out.append((decode_plain(packet, wt), packet))
             pos = end
     if pos < n:
         out.extend((msg, None) for msg in mav.parse_buffer(data[pos:] if pos else data) or ())

@@ -38,18 +38,20 @@ from quadlocd.core.timebase import FcClock
 from quadlocd.core.units import MGAUSS_TO_UT
 from quadlocd.protocols import mavlink
 from quadlocd.protocols.marvelmind import POSITION_CODES, MarvelmindDecoder
-from quadlocd.protocols.sfm3000 import Sfm3000Decoder
-from quadlocd.protocols.tlog import (
+from quadlocd.protocols.mavlink_wire import (
     MAGIC_V2,
     PAYLOAD_MARVELMIND,
     PAYLOAD_SFM3000,
     TUNNEL_ID,
-    TUNNEL_MAX_PAYLOAD,
+    TUNNEL_KEY,
     packet_fields,
     packet_header,
+    tunnel_key,
+    tunnel_payload,
     untunnel,
     untunnel_packet,
 )
+from quadlocd.protocols.sfm3000 import Sfm3000Decoder
 
 IMU_PRIORITY = ("RAW_IMU", "SCALED_IMU", "HIGHRES_IMU", "SCALED_IMU2", "SCALED_IMU3")
 """IMU message types in order of preference; the decoder follows the best one present."""
@@ -60,7 +62,8 @@ PACKET_IDS: frozenset[int] = frozenset([TUNNEL_ID] + [
                  "EXTENDED_SYS_STATE")
 ])
 """Ids of the messages the decoder reads: replay has the tlog reader leave them raw for
-:meth:`RecordingDecoder.feed_packet` (all of plain types: :func:`~quadlocd.protocols.tlog.packet_fields` reads them)."""
+:meth:`RecordingDecoder.feed_packet` (all of plain types: :func:`~quadlocd.protocols.mavlink_wire.packet_fields` reads
+them)."""
 
 FC_COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1
 """The flight controller's component id (its system id is ``[mavlink] system_id``, protocols.md 4.6)."""
@@ -68,18 +71,6 @@ FC_COMPONENT_ID = mavlink2.MAV_COMP_ID_AUTOPILOT1
 _VEHICLE_STATE = frozenset({"HEARTBEAT", "EXTENDED_SYS_STATE"})
 """Messages read only from the autopilot component."""
 _VEHICLE_STATE_IDS = frozenset(getattr(mavlink2, f"MAVLINK_MSG_ID_{name}") for name in _VEHICLE_STATE)
-
-_MAV2_HEADER = 10
-_TUNNEL_DATA = _MAV2_HEADER + 5
-"""Offset of the payload bytes in a MAVLink 2 TUNNEL packet (header, payload_type, targets, payload_length)."""
-
-
-def _truncated_tunnel_data(packet: bytes, length: int) -> bytes:
-    """The first ``length`` payload bytes of a MAVLink 2 TUNNEL packet whose payload (at least its 5 field
-    bytes) ends before them: the trailing zero bytes MAVLink 2 dropped put back."""
-    data = packet[_TUNNEL_DATA : _MAV2_HEADER + packet[1]]
-    return data + bytes(length - len(data))
-
 
 REBOOT_BACKSTEP_S = 1.0
 """A boot clock stepping back by more than this (s) is a flight-controller reboot."""
@@ -131,13 +122,12 @@ class RecordingDecoder:
         reading does not change (SITL's barometer and compass) is there, though it gives no new event; a compass
         reading 0 (none) or an invalid pressure is not heard."""
         ids = (settings.system_id, settings.component_id)
-        own = bytes(ids) + TUNNEL_ID.to_bytes(3, "little") if all(0 <= k <= 0xFF for k in ids) else None
         self._fc_ids = (settings.system_id, FC_COMPONENT_ID)
-        self._own_devices: dict[bytes, Callable[[float, bytes], list[SensorEvent]]] = {} if own is None else {
-            own + PAYLOAD_MARVELMIND.to_bytes(2, "little"): self._marvelmind_bytes,
-            own + PAYLOAD_SFM3000.to_bytes(2, "little"): self._sfm3000_read,
-        }
-        """Bytes 5-11 of our own MAVLink 2 TUNNEL packets of each device (sender ids, message id, payload_type)."""
+        self._own_devices: dict[bytes, Callable[[float, bytes], list[SensorEvent]]] = {
+            tunnel_key(*ids, PAYLOAD_MARVELMIND): self._marvelmind_bytes,
+            tunnel_key(*ids, PAYLOAD_SFM3000): self._sfm3000_read,
+        } if all(0 <= k <= 0xFF for k in ids) else {}
+        """Our own MAVLink 2 TUNNEL packets of each device by their :data:`TUNNEL_KEY` bytes."""
         handler = Callable[[float, mavlink.MavMessage, str], list[SensorEvent]]
         self._fc_handlers: dict[str, handler] = {
             "TIMESYNC": self._timesync, **dict.fromkeys(IMU_PRIORITY, self._imu), "SCALED_PRESSURE": self._baro,
@@ -167,13 +157,9 @@ class RecordingDecoder:
         if packet[0] == MAGIC_V2:
             # Our own device reads, the bulk of a recording: the payload taken straight from the packet when
             # it is all there (MAVLink 2 drops trailing zero bytes) and valid; anything else as below.
-            device = self._own_devices.get(packet[5:12])
-            if device is not None:
-                n = packet[1]
-                if n >= 5 and (length := packet[14]) <= TUNNEL_MAX_PAYLOAD:
-                    data = packet[_TUNNEL_DATA : _TUNNEL_DATA + length] if length + 5 <= n \
-                        else _truncated_tunnel_data(packet, length)
-                    return device(arrival_s, data)
+            device = self._own_devices.get(packet[TUNNEL_KEY])
+            if device is not None and (data := tunnel_payload(packet)) is not None:
+                return device(arrival_s, data)
         msg_id, system_id, component_id = packet_header(packet)
         own = system_id == self.settings.system_id and component_id == self.settings.component_id
         if msg_id == TUNNEL_ID:

@@ -9,8 +9,9 @@ index MAVProxy and MAVExplorer use for multi-link logs, so a recording stays "li
 tools; the price is a 4 µs resolution (a stored time is the given one rounded down to a
 multiple of 4 µs). :class:`TlogReader` returns the stored 8-byte value unchanged.
 
-Companion devices are recorded as raw bytes in TUNNEL messages (``payload_type``
-:data:`PAYLOAD_MARVELMIND` or :data:`PAYLOAD_SFM3000`, target 0/0).
+This module holds the records, their time and the resynchronisation over damage; the packets
+themselves (header, length and CRC checks, decoding by template, and the TUNNEL messages that
+carry the companion's devices) are :mod:`quadlocd.protocols.mavlink_wire`'s.
 
 pymavlink chooses its dialect from the first packet of a file: after a MAVLink 1 first packet
 it decodes with the v1 dialect, which lacks TUNNEL (it shows UNKNOWN_385). Recordings that
@@ -22,7 +23,6 @@ from __future__ import annotations
 import os
 import re
 import struct
-from collections import namedtuple
 from collections.abc import Iterator
 from dataclasses import dataclass
 from enum import Enum, auto
@@ -30,32 +30,26 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO, Final, NamedTuple
 
-from fastcrc.crc16 import mcrf4xx as crc16_mcrf4xx  # MAVLink's X.25 CRC, compiled (a pymavlink dependency)
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from quadlocd.core.errors import DecodeError, InputError
+from quadlocd.core.errors import InputError
 from quadlocd.protocols.mavlink import MAVLink, MavMessage, new_mav
+from quadlocd.protocols.mavlink_wire import (
+    MAGIC_V1,
+    MAGIC_V2,
+    MAX_PACKET_LEN,
+    V2_OVERHEAD,
+    WireType,
+    crc_ok,
+    decode_plain,
+    packet_length,
+    packet_msg_id,
+    plain_type,
+    wire_type,
+)
 
-PAYLOAD_MARVELMIND: Final = 40961
-"""TUNNEL payload_type 0xA001: bytes read from the Marvelmind serial port, as read."""
-
-PAYLOAD_SFM3000: Final = 40962
-"""TUNNEL payload_type 0xA002: one SFM3000 read (data MSB, data LSB, CRC-8)."""
-
-TUNNEL_MAX_PAYLOAD: Final = 128
-"""Size of the TUNNEL payload array, bytes."""
-
-SFM3000_READ_LEN: Final = 3
-
-MAGIC_V1: Final = 0xFE
-MAGIC_V2: Final = 0xFD
-_HEADER_V1 = 6  # magic, len, seq, sysid, compid, msgid
-_HEADER_V2 = 10  # magic, len, incompat, compat, seq, sysid, compid, msgid (3 bytes)
-_CRC_LEN = 2
-_SIGNATURE_LEN = 13
-_IFLAG_SIGNED = 0x01
 _TIME_LEN = 8
-_MAX_RECORD = _TIME_LEN + _HEADER_V2 + 255 + _CRC_LEN + _SIGNATURE_LEN
+_MAX_RECORD = _TIME_LEN + MAX_PACKET_LEN
 _LOOKAHEAD = _MAX_RECORD + _TIME_LEN + 3  # one whole record plus the start of the next
 
 _UNIX_MAX_USEC = 4_102_444_800_000_000  # 2100-01-01T00:00:00Z
@@ -66,27 +60,11 @@ _TIME = struct.Struct(">Q")
 _FAST_HEADER = struct.Struct(">QBBB4x3s")
 """What the reader's fast path needs of a record: time, then the MAVLink 2 magic, length, incompat flags and the
 message id's 3 bytes (little-endian; compat flags, sequence and sender ids skipped)."""
-_MAVLINK_MAP = mavlink2.mavlink_map
-_CRC_EXTRA = [bytes((k,)) for k in range(256)]
 _UNSEEN: Final[Any] = object()
 
 
 # --------------------------------------------------------------------------------------------
 # Writing
-
-
-def _packet_length(packet: bytes | bytearray, offset: int = 0) -> int | None:
-    """Length of the MAVLink packet starting at ``offset`` from its header, or None if not a header."""
-    magic = packet[offset]
-    if magic == MAGIC_V1:
-        return _HEADER_V1 + packet[offset + 1] + _CRC_LEN
-    if magic == MAGIC_V2:
-        flags = packet[offset + 2]
-        if flags & ~_IFLAG_SIGNED:
-            return None
-        signature = _SIGNATURE_LEN if flags & _IFLAG_SIGNED else 0
-        return _HEADER_V2 + packet[offset + 1] + _CRC_LEN + signature
-    return None
 
 
 class TlogWriter:
@@ -117,7 +95,7 @@ class TlogWriter:
             raise ValueError(
                 f"timestamp {t_usec} µs is earlier than the previous one ({self._last_t_usec} µs)"
             )
-        length = _packet_length(packet) if len(packet) >= 3 else None
+        length = packet_length(packet) if len(packet) >= 3 else None
         if length != len(packet):
             raise ValueError(f"not one complete MAVLink packet ({len(packet)} bytes, header says {length})")
         self._file.write(struct.pack(">Q", t_usec & ~3) + bytes(packet))
@@ -160,8 +138,8 @@ class TlogRecord(NamedTuple):
     """One record: stored time (UNIX µs), the decoded message, the packet (a named tuple: cheap to make).
 
     ``msg`` is None for an unknown id, and for the ids the reader was asked to leave undecoded
-    (``raw_ids``; their CRC has been checked all the same): :func:`packet_header`,
-    :func:`untunnel_packet` and :func:`packet_fields` read those packets directly.
+    (``raw_ids``; their CRC has been checked all the same): the readers of
+    :mod:`~quadlocd.protocols.mavlink_wire` take those packets directly.
     """
 
     t_usec: int
@@ -305,7 +283,7 @@ class TlogReader:
             return False
         if n > _TIME_LEN and buf[i + _TIME_LEN] not in (MAGIC_V1, MAGIC_V2):
             return False
-        return not (n > _TIME_LEN + 2 and _packet_length(buf, i + _TIME_LEN) is None)
+        return not (n > _TIME_LEN + 2 and packet_length(buf, i + _TIME_LEN) is None)
 
     def _classify(self, pos: int) -> tuple[_Kind, int, int]:
         """(kind, record length, timestamp) of a record candidate at file offset ``pos`` (not at the end)."""
@@ -327,26 +305,16 @@ class TlogReader:
         if jump and t_usec >= _UNIX_MAX_USEC:
             return _Kind.NOT_A_RECORD, 0, 0
         p = i + _TIME_LEN
-        magic = buf[p]
-        if magic == MAGIC_V2:
-            flags = buf[p + 2]
-            if flags & ~_IFLAG_SIGNED:
-                return _Kind.NOT_A_RECORD, 0, 0
-            body_end = p + _HEADER_V2 + buf[p + 1]
-            total = body_end + _CRC_LEN + (_SIGNATURE_LEN if flags else 0) - i
-        elif magic == MAGIC_V1:
-            body_end = p + _HEADER_V1 + buf[p + 1]
-            total = body_end + _CRC_LEN - i
-        else:
+        length = packet_length(buf, p)
+        if length is None:
             return _Kind.NOT_A_RECORD, 0, 0
+        total = _TIME_LEN + length
         if avail < total:
             return (_Kind.NOT_A_RECORD, 0, 0) if jump else (_Kind.INCOMPLETE, total, t_usec)
-        msg_id = buf[p + 7] | buf[p + 8] << 8 | buf[p + 9] << 16 if magic == MAGIC_V2 else buf[p + 5]
-        msg_type = _MAVLINK_MAP.get(msg_id)
-        if msg_type is None:
+        wt = wire_type(packet_msg_id(buf, p))
+        if wt is None:
             return (_Kind.NOT_A_RECORD, 0, 0) if jump else (_Kind.UNKNOWN_ID, total, t_usec)
-        crc = crc16_mcrf4xx(_CRC_EXTRA[msg_type.crc_extra], crc16_mcrf4xx(buf[p + 1 : body_end]))
-        if crc != buf[body_end] | buf[body_end + 1] << 8:
+        if not crc_ok(buf, p, wt.crc_extra):
             return (_Kind.NOT_A_RECORD, 0, 0) if jump else (_Kind.BAD_CRC, total, t_usec)
         return (_Kind.JUMP if jump else _Kind.OK), total, t_usec
 
@@ -423,28 +391,28 @@ class TlogReader:
         i = pos - self._base
         packet = self._buf[i + _TIME_LEN : i + total]
         if decode:
-            msg_id = packet_header(packet)[0]
+            msg_id = packet_msg_id(packet)
             if msg_id not in self._raw_ids:
                 plain = plain_type(msg_id)
                 if plain is not None and (packet[0] == MAGIC_V1 or packet[2] == 0):
-                    return TlogRecord(t_usec, decode_plain(packet, msg_id, plain), packet)
+                    return TlogRecord(t_usec, decode_plain(packet, plain), packet)
                 return TlogRecord(t_usec, self._mav.decode(bytearray(packet)), packet)
         return TlogRecord(t_usec, None, packet)
 
-    def _fast_entry(self, msg_id: int) -> tuple[bytes, PlainType | None, int] | None:
-        """(CRC extra byte, plain type (None for an id left raw), the id) of an id the fast path reads, else None."""
-        msg_type = _MAVLINK_MAP.get(msg_id)
-        if msg_type is None:
+    def _fast_entry(self, msg_id: int) -> tuple[WireType, bool] | None:
+        """(wire type, whether to decode it) of an id the fast path reads (one left raw, or of a plain type),
+        else None."""
+        wt = wire_type(msg_id)
+        if wt is None:
             return None
         if msg_id in self._raw_ids:
-            return _CRC_EXTRA[msg_type.crc_extra], None, msg_id
-        plain = plain_type(msg_id)
-        return None if plain is None else (_CRC_EXTRA[msg_type.crc_extra], plain, msg_id)
+            return wt, False
+        return (wt, True) if wt.plain else None
 
     def _records(self) -> Iterator[TlogRecord]:
         stats = self.stats
         pos = 0
-        fast: dict[bytes, tuple[bytes, PlainType | None, int] | None] = {}  # by the message id's 3 bytes
+        fast: dict[bytes, tuple[WireType, bool] | None] = {}  # by the message id's 3 bytes
         make = tuple.__new__
         while True:
             # Fast path, the common case: right after an accepted record, a whole record is buffered and it
@@ -467,18 +435,15 @@ class TlogReader:
                     if entry is None:
                         break
                     p = i + _TIME_LEN
-                    body_end = p + _HEADER_V2 + length
-                    if crc16_mcrf4xx(entry[0], crc16_mcrf4xx(buf[p + 1 : body_end])) \
-                            != buf[body_end] | buf[body_end + 1] << 8:
+                    wt = entry[0]
+                    if not crc_ok(buf, p, wt.crc_extra):
                         break
-                    i = body_end + _CRC_LEN
+                    i = p + V2_OVERHEAD + length
                     packet = buf[p:i]
-                    plain = entry[1]
                     stats.records += 1
                     ref = t_usec
                     pos = base + i
-                    yield make(TlogRecord, (t_usec, None if plain is None else decode_plain(packet, entry[2], plain),
-                                            packet))
+                    yield make(TlogRecord, (t_usec, decode_plain(packet, wt) if entry[1] else None, packet))
                 self._last_t = ref
             if self._ensure(pos, 1) <= 0:
                 return
@@ -531,211 +496,6 @@ class TlogReader:
             pos = found
 
 
-@dataclass(slots=True)
-class PlainType:
-    """A message type without array or string fields: decoded by :func:`decode_plain`."""
-
-    cls: type[MavMessage]
-    unpacker: struct.Struct
-    order: tuple[int, ...] | None
-    """Wire position of each constructor argument (None: the same order)."""
-    template: dict[str, Any] | None = None
-    """What the type's constructor sets besides the fields (from its first message): later messages of the
-    type are built from it and their fields without running the constructor."""
-
-
-_PLAIN_TYPES: dict[int, PlainType | None] = {}
-
-
-def plain_type(msg_id: int) -> PlainType | None:
-    """The :class:`PlainType` of a known message id, or None if the type has arrays or strings."""
-    try:
-        return _PLAIN_TYPES[msg_id]
-    except KeyError:
-        pass
-    cls = _MAVLINK_MAP[msg_id]
-    plain = None
-    if sum(cls.lengths) == len(cls.lengths) and not any(c in cls.unpacker.format for c in "sc"):
-        order = tuple(cls.orders)
-        plain = PlainType(cls, cls.unpacker, None if order == tuple(range(len(order))) else order)
-    _PLAIN_TYPES[msg_id] = plain
-    return plain
-
-
-def decode_plain(packet: bytes, msg_id: int, plain: PlainType) -> MavMessage:
-    """What ``MAVLink.decode`` returns for a CRC-checked, unsigned packet of a plain type (same attributes)."""
-    v2 = packet[0] == MAGIC_V2
-    start = _HEADER_V2 if v2 else _HEADER_V1
-    length = packet[1]
-    unpacker = plain.unpacker
-    if length >= unpacker.size:
-        fields = unpacker.unpack_from(packet, start)
-    else:  # MAVLink 2 truncates trailing zero bytes of the payload
-        fields = unpacker.unpack(packet[start : start + length] + bytes(unpacker.size - length))
-    if plain.order is not None:
-        fields = tuple([fields[k] for k in plain.order])
-    cls = plain.cls
-    if plain.template is None:
-        msg = cls(*fields)
-        plain.template = {k: v for k, v in msg.__dict__.items() if k not in cls.fieldnames}
-        attrs = msg.__dict__
-    else:
-        msg = object.__new__(cls)
-        attrs = dict(zip(cls.fieldnames, fields, strict=True))
-        attrs.update(plain.template)
-    msgbuf = bytearray(packet)
-    end = start + length
-    attrs["_signed"] = False
-    attrs["_msgbuf"] = msgbuf
-    attrs["_payload"] = msgbuf[6:-_CRC_LEN]  # as pymavlink sets it (from byte 6 for v1 and v2 alike)
-    attrs["_crc"] = packet[end] | packet[end + 1] << 8
-    header = mavlink2.MAVLink_header
-    if v2:
-        attrs["_header"] = header(msg_id, packet[2], packet[3], length, packet[4], packet[5], packet[6])
-    else:
-        attrs["_header"] = header(msg_id, 0, 0, length, packet[2], packet[3], packet[4])
-    msg.__dict__ = attrs
-    return msg
-
-
-def _fields_type(cls: type[MavMessage]) -> type[tuple[Any, ...]]:
-    """A named tuple of ``cls``'s fields (pymavlink's names and order) with ``get_type`` and ``get_fieldnames``."""
-    name: str = cls.msgname
-    names: list[str] = list(cls.fieldnames)
-
-    def get_type(self: tuple[Any, ...]) -> str:
-        return name
-
-    def get_fieldnames(self: tuple[Any, ...]) -> list[str]:
-        return names
-
-    base = namedtuple(name, names)  # type: ignore[misc]  # the names come from the dialect
-    return type(name, (base,), {"__slots__": (), "get_type": get_type, "get_fieldnames": get_fieldnames})
-
-
-_FIELDS_TYPES: dict[int, type[tuple[Any, ...]] | None] = {}
-
-
-def packet_fields(packet: bytes) -> MavMessage | None:
-    """The fields of one CRC-checked packet of a plain type (no array or string field), without a pymavlink object.
-
-    A named tuple whose attributes are the message's fields, valued as ``MAVLink.decode`` gives them,
-    with ``get_type()`` and ``get_fieldnames()`` as pymavlink's; None for other types and unknown ids.
-    The sender's ids are in the header (:func:`packet_header`).
-    """
-    v2 = packet[0] == MAGIC_V2
-    msg_id = packet[7] | packet[8] << 8 | packet[9] << 16 if v2 else packet[5]
-    try:
-        view = _FIELDS_TYPES[msg_id]
-    except KeyError:
-        plain = plain_type(msg_id) if msg_id in _MAVLINK_MAP else None
-        view = _FIELDS_TYPES[msg_id] = None if plain is None else _fields_type(plain.cls)
-    if view is None:
-        return None
-    plain = _PLAIN_TYPES[msg_id]
-    assert plain is not None
-    start = _HEADER_V2 if v2 else _HEADER_V1
-    length = packet[1]
-    unpacker = plain.unpacker
-    if length >= unpacker.size:
-        fields = unpacker.unpack_from(packet, start)
-    else:  # MAVLink 2 truncates trailing zero bytes of the payload
-        fields = unpacker.unpack(packet[start : start + length] + bytes(unpacker.size - length))
-    if plain.order is not None:
-        fields = tuple([fields[k] for k in plain.order])
-    return tuple.__new__(view, fields)
-
-
 def read_tlog(path: str | os.PathLike[str]) -> Iterator[TlogRecord]:
     """Iterate over the records of a tlog (see :class:`TlogReader`, which also keeps counters)."""
     return iter(TlogReader(path))
-
-
-# --------------------------------------------------------------------------------------------
-# TUNNEL wrapping of companion devices
-
-
-def _tunnel(payload_type: int, data: bytes) -> MavMessage:
-    padded = list(data) + [0] * (TUNNEL_MAX_PAYLOAD - len(data))
-    return mavlink2.MAVLink_tunnel_message(0, 0, payload_type, len(data), padded)
-
-
-def tunnel_messages_for_serial(data: bytes) -> list[MavMessage]:
-    """TUNNEL messages (:data:`PAYLOAD_MARVELMIND`) carrying ``data`` in order, 1..128 bytes each."""
-    return [
-        _tunnel(PAYLOAD_MARVELMIND, data[i : i + TUNNEL_MAX_PAYLOAD])
-        for i in range(0, len(data), TUNNEL_MAX_PAYLOAD)
-    ]
-
-
-def tunnel_message_for_sfm3000(read3: bytes) -> MavMessage:
-    """The TUNNEL message (:data:`PAYLOAD_SFM3000`) of one 3-byte SFM3000 read (MSB, LSB, CRC-8)."""
-    if len(read3) != SFM3000_READ_LEN:
-        raise ValueError(f"an SFM3000 read is {SFM3000_READ_LEN} bytes, got {len(read3)}")
-    return _tunnel(PAYLOAD_SFM3000, read3)
-
-
-def packet_header(packet: bytes) -> tuple[int, int, int]:
-    """``(message id, system id, component id)`` of one MAVLink v1 or v2 packet."""
-    if packet[0] == MAGIC_V1:
-        return packet[5], packet[3], packet[4]
-    return packet[7] | packet[8] << 8 | packet[9] << 16, packet[5], packet[6]
-
-
-TUNNEL_ID: Final = mavlink2.MAVLINK_MSG_ID_TUNNEL
-"""MAVLink message id of TUNNEL (385)."""
-_TUNNEL_FIELDS = struct.Struct("<HBBB")  # payload_type, target_system, target_component, payload_length
-
-
-def untunnel_packet(packet: bytes) -> tuple[int, bytes] | None:
-    """Like :func:`untunnel`, straight from a CRC-checked v2 TUNNEL packet (None for other packets).
-
-    MAVLink 2 drops trailing zero bytes of the payload, so the fields are read from the payload
-    padded back with zeros. Raises :class:`DecodeError` when payload_length exceeds 128.
-    """
-    if packet[0] != MAGIC_V2 or packet[7] | packet[8] << 8 | packet[9] << 16 != TUNNEL_ID:
-        return None
-    body_end = _HEADER_V2 + packet[1]
-    if body_end - _HEADER_V2 >= _TUNNEL_FIELDS.size:
-        payload_type, _, _, length = _TUNNEL_FIELDS.unpack_from(packet, _HEADER_V2)
-    else:
-        head = packet[_HEADER_V2:body_end]
-        payload_type, _, _, length = _TUNNEL_FIELDS.unpack(head + bytes(_TUNNEL_FIELDS.size - len(head)))
-    if length > TUNNEL_MAX_PAYLOAD:
-        raise DecodeError(f"TUNNEL payload_length {length} exceeds {TUNNEL_MAX_PAYLOAD}")
-    start = _HEADER_V2 + _TUNNEL_FIELDS.size
-    data = bytes(packet[start : min(start + length, body_end)])
-    if len(data) < length:  # trailing zeros truncated by MAVLink 2
-        data += bytes(length - len(data))
-    return payload_type, data
-
-
-def untunnel(msg: MavMessage) -> tuple[int, bytes] | None:
-    """(payload_type, the first payload_length payload bytes) of a TUNNEL message; None for others.
-
-    Raises :class:`DecodeError` for a TUNNEL whose payload_length exceeds 128.
-    """
-    if msg.get_msgId() != mavlink2.MAVLINK_MSG_ID_TUNNEL:
-        return None
-    length = int(msg.payload_length)
-    if length > TUNNEL_MAX_PAYLOAD:
-        raise DecodeError(f"TUNNEL payload_length {length} exceeds {TUNNEL_MAX_PAYLOAD}")
-    return int(msg.payload_type), bytes(msg.payload[:length])
-
-
-_TUNNEL_CRC_EXTRA = bytes((mavlink2.MAVLink_tunnel_message.crc_extra,))
-_TUNNEL_ID_BYTES = TUNNEL_ID.to_bytes(3, "little")
-
-
-def tunnel_packets(seq: int, system_id: int, component_id: int, payload_type: int, data: bytes) -> list[bytes]:
-    """The unsigned MAVLink 2 TUNNEL packets carrying ``data`` (1..128 bytes each), sequence numbers
-    from ``seq``: byte for byte what pymavlink packs, without building message objects (the daemon
-    records every device read this way)."""
-    out = []
-    for k, i in enumerate(range(0, len(data), TUNNEL_MAX_PAYLOAD)):
-        chunk = data[i : i + TUNNEL_MAX_PAYLOAD]
-        payload = (_TUNNEL_FIELDS.pack(payload_type, 0, 0, len(chunk)) + chunk).rstrip(b"\0") or b"\0"
-        body = bytes((len(payload), 0, 0, (seq + k) & 0xFF, system_id, component_id)) + _TUNNEL_ID_BYTES + payload
-        crc = crc16_mcrf4xx(_TUNNEL_CRC_EXTRA, crc16_mcrf4xx(body))
-        out.append(bytes((MAGIC_V2,)) + body + crc.to_bytes(2, "little"))
-    return out

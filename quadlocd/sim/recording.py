@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from quadlocd.core.events import LandedState
 from quadlocd.core.frames import map_rotation
-from quadlocd.protocols import marvelmind, mavlink, sfm3000, tlog
+from quadlocd.protocols import marvelmind, mavlink, mavlink_wire, sfm3000
 from quadlocd.sim.scenario import Scenario
 from quadlocd.sim.sensor_suite import SensorData
 from quadlocd.sim.truth import Truth
@@ -296,10 +296,10 @@ def build_records(scenario: Scenario, truth: Truth, data: SensorData, seed_seq: 
     for t in np.arange(0.0, truth.t[-1], 1.0):
         own.append((float(t) + 0.2, 1, mavlink.build_heartbeat_companion()))
     for t_read, chunk in marvelmind_stream(scenario, data, rng_mm, stats):
-        for msg in tlog.tunnel_messages_for_serial(chunk):
+        for msg in mavlink_wire.tunnel_messages_for_serial(chunk):
             own.append((t_read, 2, msg))
     for t_read, read3 in flow_reads(data, scenario, rng_flow):
-        own.append((t_read, 3, tlog.tunnel_message_for_sfm3000(read3)))
+        own.append((t_read, 3, mavlink_wire.tunnel_message_for_sfm3000(read3)))
     own.sort(key=lambda o: (o[0], o[1]))
     for t, _, msg in own:
         records.append((_us(timing.start_unix_s, t), companion.pack(msg)))

@@ -11,7 +11,8 @@ import pytest
 
 from quadlocd.core.outputs import NavSolution
 from quadlocd.daemon import Daemon
-from quadlocd.protocols.tlog import TUNNEL_ID, TlogReader, packet_header
+from quadlocd.protocols.mavlink_wire import TUNNEL_ID, packet_header
+from quadlocd.protocols.tlog import TlogReader
 from quadlocd.replay import ReplayRun
 from quadlocd.sim.harness import Harness, VisionReport, vision_report
 from quadlocd.sim.scenario import Scenario

@@ -26,7 +26,8 @@ from pymavlink.generator.mavcrc import x25crc
 
 from quadlocd.core.errors import InputError
 from quadlocd.protocols import mavlink as mv
-from quadlocd.protocols.tlog import TlogReader, TlogWriter, tunnel_messages_for_serial
+from quadlocd.protocols.mavlink_wire import tunnel_messages_for_serial
+from quadlocd.protocols.tlog import TlogReader, TlogWriter
 
 FUZZ = settings.get_profile("quadlocd-fuzz")
 

@@ -17,7 +17,8 @@ from quadlocd.core.events import BaroEvent, ImuEvent
 from quadlocd.core.outputs import Mode, NavSolution
 from quadlocd.pipeline.decode import PACKET_IDS, DecoderSettings, RecordingDecoder
 from quadlocd.pipeline.sinks import ESTIMATE_COLUMNS, EstimateCsvWriter
-from quadlocd.protocols.tlog import TlogReader, packet_header
+from quadlocd.protocols.mavlink_wire import packet_header
+from quadlocd.protocols.tlog import TlogReader
 
 FIXTURE = Path(__file__).parents[2] / "data" / "ardusub-small.tlog"
 
@@ -141,7 +142,7 @@ def _hedge_frames() -> list[bytes]:
 
 def test_hedge_fixes_are_counted_but_not_decoded_once_the_beacons_are_known_unless_used() -> None:
     from quadlocd.core.events import BeaconPositionsEvent, HedgePositionEvent, RangesEvent
-    from quadlocd.protocols.tlog import PAYLOAD_MARVELMIND
+    from quadlocd.protocols.mavlink_wire import PAYLOAD_MARVELMIND
 
     kinds = {}
     for used in (True, False):
@@ -163,7 +164,7 @@ def test_device_reads_from_packets_decode_as_their_pymavlink_messages() -> None:
     packet), an empty one, one of 128 bytes, payload_length beyond 128, another sender, an unknown payload
     type; the packet path must give the events and counters pymavlink's messages give."""
     from quadlocd.protocols import marvelmind as mm
-    from quadlocd.protocols.tlog import PAYLOAD_MARVELMIND, PAYLOAD_SFM3000
+    from quadlocd.protocols.mavlink_wire import PAYLOAD_MARVELMIND, PAYLOAD_SFM3000
 
     own = mavlink2.MAVLink(None, srcSystem=1, srcComponent=197)
     other = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -204,7 +205,7 @@ def test_device_reads_from_packets_decode_as_their_pymavlink_messages() -> None:
 
 def test_a_device_is_counted_from_its_first_read_even_without_events() -> None:
     """The summary lists a source from its first read on, in the order the sources were first read."""
-    from quadlocd.protocols.tlog import PAYLOAD_MARVELMIND, PAYLOAD_SFM3000, tunnel_packets
+    from quadlocd.protocols.mavlink_wire import PAYLOAD_MARVELMIND, PAYLOAD_SFM3000, tunnel_packets
 
     dec = RecordingDecoder(DecoderSettings())
     (half_frame,) = tunnel_packets(0, 1, 197, PAYLOAD_MARVELMIND, b"\xff\x47\x11\x00\x16\x01\x02")

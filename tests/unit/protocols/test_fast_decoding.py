@@ -15,7 +15,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from quadlocd.core.events import SensorEvent
 from quadlocd.protocols import marvelmind as mm
 from quadlocd.protocols.mavlink import new_mav
-from quadlocd.protocols.tlog import TlogReader, packet_fields
+from quadlocd.protocols.mavlink_wire import packet_fields
+from quadlocd.protocols.tlog import TlogReader
 from tests.unit.protocols.test_marvelmind import STREAM
 
 FIXTURE = Path(__file__).parents[2] / "data" / "ardusub-small.tlog"

@@ -22,17 +22,14 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from quadlocd.core.errors import DecodeError, InputError
 from quadlocd.core.units import G0
 from quadlocd.protocols import mavlink as mv
-from quadlocd.protocols.tlog import (
+from quadlocd.protocols.mavlink_wire import (
     PAYLOAD_MARVELMIND,
     PAYLOAD_SFM3000,
-    TlogReader,
-    TlogRecord,
-    TlogWriter,
-    read_tlog,
     tunnel_message_for_sfm3000,
     tunnel_messages_for_serial,
     untunnel,
 )
+from quadlocd.protocols.tlog import TlogReader, TlogRecord, TlogWriter, read_tlog
 
 FIXTURE = Path(__file__).parents[2] / "data" / "ardusub-small.tlog"
 T0 = 1_700_000_000_000_001  # UNIX µs (2023-11-14), low bits deliberately not zero

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from quadlocd.protocols.mavlink import new_mav
-from quadlocd.protocols.tlog import (
+from quadlocd.protocols.mavlink_wire import (
     PAYLOAD_MARVELMIND,
     PAYLOAD_SFM3000,
     tunnel_message_for_sfm3000,

@@ -15,8 +15,8 @@ from quadlocd.core.frames import dcm_from_quat, map_to_ned
 from quadlocd.core.units import EARTH_RATE_RADPS, baro_height_m
 from quadlocd.protocols import mavlink
 from quadlocd.protocols.marvelmind import BeaconPositions, HedgePosition, MarvelmindDecoder, RawDistances
+from quadlocd.protocols.mavlink_wire import PAYLOAD_MARVELMIND, PAYLOAD_SFM3000, untunnel
 from quadlocd.protocols.sfm3000 import Sfm3000Decoder, raw_to_slm
-from quadlocd.protocols.tlog import PAYLOAD_MARVELMIND, PAYLOAD_SFM3000, untunnel
 from quadlocd.sim import sensor_suite
 from quadlocd.sim.recording import build_records
 from quadlocd.sim.route import build_reference
