@@ -101,7 +101,7 @@ def run_replay(recording: str, config: str, out: str, strategy: str | None = Non
         rows=run.writer.rows,
         withheld=run.withheld,
         late=run.buffer.stats.late,
-        fc_reboots=run.decoder.counters.fc_reboots,
+        fc_reboots=run.decoder.session.counters["fc_reboots"],
         resets={str(k): v for k, v in est.counters.resets.items()},
         tlog={k: getattr(reader.stats, k) for k in ("records", "bad_crc", "skipped_bytes", "truncated", "unknown_ids")},
     )

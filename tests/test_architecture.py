@@ -26,6 +26,20 @@ def test_inner_layers_load_no_io_or_framework_modules(package):
     assert out.stdout.strip() == "", f"{package} loaded {out.stdout.strip()}"
 
 
+SANS_IO_MODULES = ["quadlocd.protocols.mavlink_wire", "quadlocd.protocols.fc_session"]
+"""The MAVLink framing and the flight-controller session: driven by the live link and by replay alike."""
+
+
+@pytest.mark.parametrize("module", SANS_IO_MODULES)
+def test_sans_io_modules_load_no_io_and_read_no_clock(module):
+    forbidden = [m for m in FORBIDDEN_IN_INNER_LAYERS if m != "pymavlink"] + ["socket"]
+    code = f"import sys, {module}\nprint(','.join(m for m in {forbidden!r} if m in sys.modules))\n"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert out.stdout.strip() == "", f"{module} loaded {out.stdout.strip()}"
+    text = (ROOT / (module.replace(".", "/") + ".py")).read_text(encoding="utf-8")
+    assert "import time" not in text and "quadlocd.io" not in text, f"{module} reads a clock"
+
+
 def test_estimation_and_protocols_do_not_import_each_other():
     for src, other in (("estimation", "protocols"), ("protocols", "estimation")):
         for path in (ROOT / "quadlocd" / src).rglob("*.py"):

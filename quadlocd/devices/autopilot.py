@@ -1,4 +1,4 @@
-"""The flight-controller link: one pymavlink connection, its upkeep, and the FC clock estimate.
+"""The flight-controller link: one pymavlink connection, its reader and its reconnection, driving an FC session.
 
 One ``mavutil.mavlink_connection`` per link (protocols.md section 6.2: never two objects on one
 endpoint), read without blocking the event loop: ``loop.add_reader`` on ``conn.fd`` (pymavlink
@@ -20,15 +20,19 @@ The connection always speaks MAVLink 2 with the ardupilotmega dialect: pymavlink
 otherwise start in MAVLink 1 and, on the first MAVLink 2 packet, replace its codec object,
 dropping any signing set up on it.
 
-Upkeep: our HEARTBEAT (onboard controller, our component) at ``heartbeat_hz``; after the
-first FC heartbeat on a connection, MAV_CMD_SET_MESSAGE_INTERVAL for each of ``rates_hz``, one
-at a time, each retried until a COMMAND_ACK comes back (ArduPilot does not keep these across
-reboots); FC reboot detection (a reading of the FC boot clock, a message timestamp or a
-TIMESYNC ``tc1``, more than 1 s behind the previous one, or FC heartbeats resuming after a
-gap of more than 3 s), upon which the rates are requested again, the clock estimate restarts
-and ``on_fc_reboot(reason)`` is called; TIMESYNC requests at ``timesync_hz`` (and answers to
-the FC's own requests). The FC clock estimate is :class:`~quadlocd.core.timebase.FcClock` (the
-one replay uses), fed with every TIMESYNC round trip and every FC-timestamped arrival.
+The session (:class:`~quadlocd.protocols.fc_session.FcSession`, sans I/O, the class replay
+uses too) owns the upkeep: our HEARTBEAT (onboard controller, our component) at
+``heartbeat_hz`` and TIMESYNC requests at ``timesync_hz`` (and answers to the FC's own
+requests); after the first FC heartbeat on a connection, MAV_CMD_SET_MESSAGE_INTERVAL for each
+of ``rates_hz``, one at a time, each retried until a COMMAND_ACK comes back (ArduPilot does not
+keep these across reboots); FC reboot detection (a reading of the FC boot clock, a message
+timestamp or a TIMESYNC ``tc1``, more than 1 s behind the previous one, or FC heartbeats
+resuming after a gap of more than 3 s), upon which the rates are requested again, the clock
+estimate restarts and ``on_fc_reboot(reason)`` is called; the FC clock estimate
+(:class:`~quadlocd.core.timebase.FcClock`), fed with every TIMESYNC round trip and every
+FC-timestamped arrival. The link hands the session every FC message (with its arrival time
+and ``time.monotonic()``, the clock of its timeouts and round trips) and every message it
+sends, acts on what the session answers, and polls it from one timer task.
 
 The FC is the component ``fc_component_id`` (1, the autopilot) of system ``system_id``: we
 use the vehicle's system id as our own (protocols.md section 4.6).
@@ -71,15 +75,16 @@ from quadlocd.core.timebase import ClockQuality, FcClock
 from quadlocd.devices import mavlink_tcp
 from quadlocd.devices.reconnect import Backoff, Health, Reconnect
 from quadlocd.io import clock
-from quadlocd.protocols.mavlink import (
-    MAVLink,
-    MavMessage,
-    build_command_long_set_message_interval,
-    build_heartbeat_companion,
-    build_timesync,
-    new_mav,
-    source_time_s,
+from quadlocd.protocols.fc_session import (
+    HEARTBEAT_TIMEOUT_S,
+    FcHeard,
+    FcRebooted,
+    FcSession,
+    LinkUp,
+    RateRefused,
+    Send,
 )
+from quadlocd.protocols.mavlink import MAVLink, MavMessage, new_mav
 from quadlocd.protocols.mavlink_wire import MAGIC_V2, V2_OVERHEAD, crc_ok, decode_plain, packet_msg_id, plain_type
 
 DEFAULT_RATES_HZ: Final[Mapping[int, float]] = {
@@ -90,18 +95,6 @@ DEFAULT_RATES_HZ: Final[Mapping[int, float]] = {
 }
 """Message id -> requested rate, Hz."""
 
-HEARTBEAT_TIMEOUT_S: Final = 3.0
-"""FC heartbeats missing this long = FC lost (and, when they resume, a possible reboot), s."""
-REBOOT_BACKSTEP_S: Final = 1.0
-"""A boot-clock timestamp this much behind the previous one means the FC rebooted, s."""
-ACK_TIMEOUT_S: Final = 1.0
-"""Wait for a COMMAND_ACK before resending the command, s."""
-ACK_ATTEMPTS: Final = 3
-"""Sends of one command per round (``confirmation`` 0, 1, 2)."""
-RATE_RETRY_S: Final = 5.0
-"""Pause between rounds of rate requests that are still unacknowledged, s."""
-TIMESYNC_PENDING_S: Final = 5.0
-"""TIMESYNC requests unanswered for this long are forgotten, s."""
 SIGNING_KEY_LEN: Final = 32
 """MAVLink 2 signing key length, bytes."""
 RETRY_MAX_S: Final = 2.0
@@ -116,20 +109,6 @@ _READ_SIZE = 65535  # bytes per read: any UDP datagram, or all a serial port hol
 _READER_POLL_S = 0.002
 _WATCHDOG_S = 0.5
 _NETWORK_SCHEMES = ("udpin:", "udpout:", "udpbcast:", "udp:", "tcpin:", "tcp:", "mcast:")
-_FC_CLOCK_MESSAGES: Final = frozenset({
-    mavlink2.MAVLINK_MSG_ID_RAW_IMU,
-    mavlink2.MAVLINK_MSG_ID_SCALED_IMU,
-    mavlink2.MAVLINK_MSG_ID_SCALED_IMU2,
-    mavlink2.MAVLINK_MSG_ID_SCALED_IMU3,
-    mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU,
-    mavlink2.MAVLINK_MSG_ID_SCALED_PRESSURE,
-    mavlink2.MAVLINK_MSG_ID_SCALED_PRESSURE2,
-    mavlink2.MAVLINK_MSG_ID_SCALED_PRESSURE3,
-    mavlink2.MAVLINK_MSG_ID_ATTITUDE,
-    mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME,
-})
-"""Messages whose ``time_usec`` / ``time_boot_ms`` is the FC boot clock (not e.g. GPS UNIX time)."""
-
 _log = structlog.get_logger(__name__)
 
 
@@ -209,44 +188,34 @@ class AutopilotLink:
     ) -> None:
         if signing_key is not None and len(signing_key) != SIGNING_KEY_LEN:
             raise ValueError(f"a MAVLink signing key is {SIGNING_KEY_LEN} bytes, got {len(signing_key)}")
-        if any(not hz > 0.0 for hz in rates_hz.values()) or not (heartbeat_hz > 0.0 and timesync_hz > 0.0):
-            raise ValueError("message, heartbeat and TIMESYNC rates must be > 0 Hz")
         self.url = url
         self.baud = baud
         self.system_id = system_id
         self.component_id = component_id
         self.fc_component_id = fc_component_id
         self.signing_key = signing_key
-        self.rates_hz = dict(rates_hz)
         self.heartbeat_hz = heartbeat_hz
         self.timesync_hz = timesync_hz
         self.use_reader_thread = use_reader_thread
-        self.clock = FcClock()
-        """The FC clock estimate (also via :attr:`offset_s`, :attr:`clock_quality`)."""
-        self.rate_results: dict[int, int | None] = dict.fromkeys(self.rates_hz)
-        """Message id -> MAV_RESULT of the last SET_MESSAGE_INTERVAL (None: not acknowledged yet)."""
         self._on_message = on_message
         self._on_sent = on_sent
         self._on_fc_reboot = on_fc_reboot
         self._on_link_up = on_link_up
         self._network = url.startswith(_NETWORK_SCHEMES)
-        self._listener = mavlink_tcp.Listener(url.removeprefix("tcpin:")) if url.startswith("tcpin:") else None
         self._reconnect = Reconnect(f"mavlink {url}", backoff if backoff is not None else Backoff(max_s=RETRY_MAX_S))
         self._counters = self._reconnect.health.counters
-        for key in ("messages", "bad_data", "signature_rejects", "sent", "fc_heartbeats", "fc_reboots",
-                    "timesync_samples", "command_retries"):
+        for key in ("messages", "bad_data", "signature_rejects", "sent"):
             self._counters[key] = 0
+        self.session = FcSession(system_id, component_id, rates_hz=rates_hz, fc_component_id=fc_component_id,
+                                 heartbeat_hz=heartbeat_hz, timesync_hz=timesync_hz, counters=self._counters)
+        """The FC session this link drives (clock, reboots, TIMESYNC, rate requests; counted in :attr:`health`)."""
+        self._listener = mavlink_tcp.Listener(url.removeprefix("tcpin:")) if url.startswith("tcpin:") else None
         self._lock = threading.Lock()  # the codec, when a reader thread shares it
         self._conn: Any = None
         self._lost: asyncio.Future[None] | None = None
-        self._rate_task: asyncio.Task[None] | None = None
-        self._ack_waiter: asyncio.Future[int] | None = None
-        self._timesync_pending: dict[int, tuple[float, float]] = {}  # ts1 ns -> (time, monotonic)
-        self._last_fc_heartbeat: float | None = None  # monotonic
-        self._last_fc_time: float | None = None  # FC boot clock, s
+        self._wake: asyncio.Event | None = None  # set when the session has something due before _upkeep_due
+        self._upkeep_due = 0.0  # monotonic time the upkeep task sleeps until
         self._connected_at = 0.0  # monotonic
-        self._rates_requested = False  # on the current connection
-        self._fc_alive = False
 
     # -- public ---------------------------------------------------------------------------------
 
@@ -258,7 +227,22 @@ class AutopilotLink:
     @property
     def fc_alive(self) -> bool:
         """Whether FC heartbeats are coming (False after :data:`HEARTBEAT_TIMEOUT_S` without one; checked at 2 Hz)."""
-        return self._fc_alive
+        return self.session.fc_alive
+
+    @property
+    def rates_hz(self) -> dict[int, float]:
+        """Message id -> rate requested (Hz)."""
+        return self.session.rates_hz
+
+    @property
+    def clock(self) -> FcClock:
+        """The FC clock estimate (also via :attr:`offset_s`, :attr:`clock_quality`)."""
+        return self.session.clock
+
+    @property
+    def rate_results(self) -> dict[int, int | None]:
+        """Message id -> MAV_RESULT of the last SET_MESSAGE_INTERVAL (None: not acknowledged yet)."""
+        return self.session.rate_results
 
     @property
     def offset_s(self) -> float | None:
@@ -315,8 +299,10 @@ class AutopilotLink:
             self._lose(error)
             raise error
         self._counters["sent"] += len(packets)
+        t, t_monotonic = clock.now(), time.monotonic()
+        for msg in msgs:
+            self.session.on_sent(t, msg, t_monotonic)
         if self._on_sent is not None:
-            t = clock.now()
             for packet in packets:
                 self._on_sent(t, packet)
         return packets
@@ -364,7 +350,8 @@ class AutopilotLink:
         lost: asyncio.Future[None] = loop.create_future()
         self._lost = lost
         self._connected_at = time.monotonic()
-        self._rates_requested = False
+        self.session.connected(self._connected_at)
+        self._wake = asyncio.Event()
         stop_thread = threading.Event()
         thread: threading.Thread | None = None
         watched_fd: int | None = None
@@ -375,7 +362,7 @@ class AutopilotLink:
             thread = threading.Thread(target=self._reader_thread, args=(conn, loop, stop_thread),
                                       name=f"mavlink {self.url}", daemon=True)
             thread.start()
-        tasks = [loop.create_task(coro) for coro in (self._heartbeats(), self._timesyncs(), self._watchdog())]
+        tasks = [loop.create_task(coro) for coro in (self._upkeep(), self._watchdog())]
         for task in tasks:
             task.add_done_callback(self._task_done)
         try:
@@ -383,12 +370,10 @@ class AutopilotLink:
         finally:
             self._conn = None
             self._lost = None
+            self._wake = None
             if watched_fd is not None:
                 loop.remove_reader(watched_fd)
             stop_thread.set()
-            if self._rate_task is not None:
-                tasks.append(self._rate_task)
-                self._rate_task = None
             for task in tasks:
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
@@ -479,146 +464,53 @@ class AutopilotLink:
         self._on_message(t, msg, bytes(msg.get_msgbuf()) if packet is None else packet)
 
     def _handle_fc(self, msg: MavMessage, t: float, t_monotonic: float) -> None:
-        msg_id = msg.get_msgId()
-        if msg_id == mavlink2.MAVLINK_MSG_ID_HEARTBEAT:
-            self._fc_heartbeat(t_monotonic)
-        elif msg_id == mavlink2.MAVLINK_MSG_ID_TIMESYNC:
-            self._timesync(msg, t, t_monotonic)
-        elif msg_id == mavlink2.MAVLINK_MSG_ID_COMMAND_ACK:
-            self._command_ack(msg)
-        if msg_id in _FC_CLOCK_MESSAGES:
-            t_fc = source_time_s(msg)
-            if t_fc is not None:
-                self._fc_clock_reading(t_fc)
-                self.clock.add_arrival(t_fc, t)
-
-    def _fc_clock_reading(self, t_fc: float) -> None:
-        """A reading of the FC boot clock (s); one far behind the previous means a reboot."""
-        last = self._last_fc_time
-        if last is not None and t_fc < last - REBOOT_BACKSTEP_S:
-            self._fc_rebooted(f"boot clock went back from {last:.3f} s to {t_fc:.3f} s")
-        self._last_fc_time = t_fc
-
-    def _fc_heartbeat(self, t_monotonic: float) -> None:
-        self._counters["fc_heartbeats"] += 1
-        last = self._last_fc_heartbeat
-        self._last_fc_heartbeat = t_monotonic
-        if not self._fc_alive:
-            self._fc_alive = True
-            _log.info("flight controller heartbeat", url=self.url)
-        if last is not None and t_monotonic - last > HEARTBEAT_TIMEOUT_S:
-            self._fc_rebooted(f"heartbeat gap of {t_monotonic - last:.1f} s")
-        elif not self._rates_requested:
-            self._request_rates()
-            if self._on_link_up is not None:
-                self._on_link_up()
-
-    def _fc_rebooted(self, reason: str) -> None:
-        """The FC (probably) rebooted: fresh clock, rates again, tell the owner."""
-        self._counters["fc_reboots"] += 1
-        _log.warning("flight controller reboot detected", url=self.url, reason=reason)
-        self.clock.reset()
-        self._last_fc_time = None
-        self._last_fc_heartbeat = time.monotonic()
-        self._request_rates()
-        if self._on_fc_reboot is not None:
-            self._on_fc_reboot(reason)
-
-    def _timesync(self, msg: MavMessage, t: float, t_monotonic: float) -> None:
-        if msg.tc1 == 0:  # the FC asks: answer with our receive time, its ts1 echoed
-            self.send(build_timesync(int(t * 1e9), msg.ts1))
-            return
-        sent = self._timesync_pending.pop(msg.ts1, None)
-        if sent is None:
-            return  # not our request (or forgotten)
-        t_send, t_send_monotonic = sent
-        tc1_s = msg.tc1 * 1e-9
-        self._fc_clock_reading(tc1_s)  # with no stream running, the only sign of a quick reboot
-        self.clock.add_timesync(t_send, t_monotonic - t_send_monotonic, tc1_s)
-        self._counters["timesync_samples"] += 1
-
-    def _command_ack(self, msg: MavMessage) -> None:
-        waiter = self._ack_waiter
-        if (
-            waiter is not None
-            and not waiter.done()
-            and msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
-            and msg.result != mavlink2.MAV_RESULT_IN_PROGRESS
-            and msg.target_system in (0, self.system_id)
-            and msg.target_component in (0, self.component_id)
-        ):
-            waiter.set_result(int(msg.result))
+        """A message from the FC through the session; act on what it answers."""
+        session = self.session
+        for action in session.on_message(t, msg, t_monotonic):
+            if isinstance(action, Send):
+                self.send(action.msg)
+            elif isinstance(action, FcHeard):
+                _log.info("flight controller heartbeat", url=self.url)
+            elif isinstance(action, LinkUp):
+                if self._on_link_up is not None:
+                    self._on_link_up()
+            elif isinstance(action, FcRebooted):
+                _log.warning("flight controller reboot detected", url=self.url, reason=action.reason)
+                if self._on_fc_reboot is not None:
+                    self._on_fc_reboot(action.reason)
+            elif isinstance(action, RateRefused):
+                _log.warning("message rate refused", url=self.url, msg_id=action.msg_id, rate_hz=action.rate_hz,
+                             result=action.result)
+        wake = self._wake
+        if wake is not None and session.next_poll() < self._upkeep_due:
+            wake.set()  # a rate request became due sooner than the upkeep task would wake
 
     # -- periodic tasks -------------------------------------------------------------------------
 
-    async def _heartbeats(self) -> None:
+    async def _upkeep(self) -> None:
+        """Send what the session has due (HEARTBEAT, TIMESYNC, rate requests), then sleep until its next due
+        time or until :meth:`_handle_fc` wakes us."""
+        session, wake = self.session, self._wake
+        assert wake is not None
         while True:
-            self.send(build_heartbeat_companion())
-            await asyncio.sleep(1.0 / self.heartbeat_hz)
-
-    async def _timesyncs(self) -> None:
-        while True:
-            t, t_monotonic = clock.now(), time.monotonic()
-            ts1 = round(t * 1e9)
-            pending = self._timesync_pending
-            for key in [k for k, (_, tm) in pending.items() if tm < t_monotonic - TIMESYNC_PENDING_S]:
-                del pending[key]
-            pending[ts1] = (t, t_monotonic)
-            self.send(build_timesync(0, ts1))
-            await asyncio.sleep(1.0 / self.timesync_hz)
+            for msg in session.poll(clock.now(), time.monotonic()):
+                self.send(msg)
+            wake.clear()
+            due = self._upkeep_due = session.next_poll()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(max(0.0, due - time.monotonic())):
+                    await wake.wait()
 
     async def _watchdog(self) -> None:
         """FC heartbeat supervision; on a serial link its loss ends the connection."""
+        session = self.session
         while True:
             await asyncio.sleep(_WATCHDOG_S)
             now = time.monotonic()
-            last = self._last_fc_heartbeat
+            silent_s = session.heartbeat_lost(now)
+            if silent_s is not None:
+                _log.warning("flight controller heartbeat lost", url=self.url, silent_s=round(silent_s, 1))
+            last = session.last_fc_heartbeat
             since = now - max(self._connected_at, last if last is not None else 0.0)
-            if self._fc_alive and last is not None and now - last > HEARTBEAT_TIMEOUT_S:
-                self._fc_alive = False
-                _log.warning("flight controller heartbeat lost", url=self.url, silent_s=round(now - last, 1))
             if not self._network and since > HEARTBEAT_TIMEOUT_S:
                 raise DeviceGoneError(f"{self.url}: no flight-controller heartbeat for {since:.1f} s")
-
-    def _request_rates(self) -> None:
-        """(Re)start requesting every configured message rate."""
-        self._rates_requested = True
-        if self._rate_task is not None:
-            self._rate_task.cancel()
-        self.rate_results = dict.fromkeys(self.rates_hz)
-        task = asyncio.get_running_loop().create_task(self._request_rates_until_acked())
-        task.add_done_callback(self._task_done)
-        self._rate_task = task
-
-    async def _request_rates_until_acked(self) -> None:
-        pending = dict(self.rates_hz)
-        while pending:
-            for msg_id, hz in list(pending.items()):
-                result = await self._set_message_interval(msg_id, hz)
-                if result is None:
-                    continue
-                del pending[msg_id]
-                self.rate_results[msg_id] = result
-                if result != mavlink2.MAV_RESULT_ACCEPTED:
-                    _log.warning("message rate refused", url=self.url, msg_id=msg_id, rate_hz=hz, result=result)
-            if pending:
-                await asyncio.sleep(RATE_RETRY_S)
-
-    async def _set_message_interval(self, msg_id: int, hz: float) -> int | None:
-        """Send one SET_MESSAGE_INTERVAL until acknowledged; the MAV_RESULT, or None after ACK_ATTEMPTS."""
-        loop = asyncio.get_running_loop()
-        for attempt in range(ACK_ATTEMPTS):
-            waiter: asyncio.Future[int] = loop.create_future()
-            self._ack_waiter = waiter
-            cmd = build_command_long_set_message_interval(self.system_id, self.fc_component_id, msg_id, 1e6 / hz)
-            cmd.confirmation = attempt
-            if attempt:
-                self._counters["command_retries"] += 1
-            try:
-                self.send(cmd)
-                return await asyncio.wait_for(waiter, ACK_TIMEOUT_S)
-            except TimeoutError:
-                continue
-            finally:
-                self._ack_waiter = None
-        return None

@@ -4,9 +4,10 @@
 timestamp, UNIX s) and returns the events it carries:
 
 - flight-controller IMU, magnetometer, barometer and attitude messages, their FC boot-clock
-  stamps mapped onto the recording clock by :class:`~quadlocd.core.timebase.FcClock` (fed by the
-  recorded TIMESYNC round trips and by arrival times); a boot clock that jumps back is a reboot
-  and restarts the clock estimate;
+  stamps mapped onto the recording clock by an :class:`~quadlocd.protocols.fc_session.FcSession`,
+  the live link's session class (its clock fed by the recorded TIMESYNC round trips and by the
+  arrival times of the readings made events; a reboot, seen as the live link sees it, restarts
+  the clock estimate);
 - the companion's TUNNEL messages: Marvelmind serial bytes through the real Marvelmind decoder
   (event time = arrival of the read that completed the frame minus the configured latency)
   and SFM3000 reads through the real SFM3000 decoder.
@@ -34,9 +35,9 @@ from quadlocd.core.events import (
     SensorEvent,
     Source,
 )
-from quadlocd.core.timebase import FcClock
 from quadlocd.core.units import MGAUSS_TO_UT
 from quadlocd.protocols import mavlink
+from quadlocd.protocols.fc_session import FcSession
 from quadlocd.protocols.marvelmind import POSITION_CODES, MarvelmindDecoder
 from quadlocd.protocols.mavlink_wire import (
     MAGIC_V2,
@@ -72,9 +73,6 @@ _VEHICLE_STATE = frozenset({"HEARTBEAT", "EXTENDED_SYS_STATE"})
 """Messages read only from the autopilot component."""
 _VEHICLE_STATE_IDS = frozenset(getattr(mavlink2, f"MAVLINK_MSG_ID_{name}") for name in _VEHICLE_STATE)
 
-REBOOT_BACKSTEP_S = 1.0
-"""A boot clock stepping back by more than this (s) is a flight-controller reboot."""
-
 _MARVELMIND: Final = Source.MARVELMIND  # a global is found faster than an enum member
 
 
@@ -98,7 +96,6 @@ class DecodeCounters:
 
     events: Counter[str] = field(default_factory=Counter)
     decode_errors: Counter[str] = field(default_factory=Counter)
-    fc_reboots: int = 0
     duplicates: Counter[str] = field(default_factory=Counter)
 
 
@@ -107,13 +104,12 @@ class RecordingDecoder:
 
     def __init__(self, settings: DecoderSettings) -> None:
         self.settings = settings
-        self.clock = FcClock()
+        self.session = FcSession(settings.system_id, settings.component_id)
+        """The FC session of the recording (its clock, reboots and TIMESYNC pairing; it requests no rates)."""
         self.marvelmind = MarvelmindDecoder()
         self.sfm3000 = Sfm3000Decoder(settings.flow_offset, settings.flow_scale)
         self.counters = DecodeCounters()
         self._imu_type: str | None = None
-        self._pending_timesync: dict[int, float] = {}
-        self._last_source_t: dict[str, float] = {}
         self._last_mag: tuple[float, ...] | None = None
         self._last_pressure: float | None = None
         self._last_press_abs: float | None = None  # SCALED_PRESSURE.press_abs (hPa) of the last baro event
@@ -180,10 +176,8 @@ class RecordingDecoder:
 
     def _own_message(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
         """One of our own messages other than TUNNEL: our TIMESYNC requests time the FC clock."""
-        if name == "TIMESYNC" and msg.tc1 == 0:
-            self._pending_timesync[int(msg.ts1)] = arrival_s
-            if len(self._pending_timesync) > 64:
-                self._pending_timesync.pop(next(iter(self._pending_timesync)))
+        if name == "TIMESYNC":
+            self.session.on_sent(arrival_s, msg)
         return []
 
     def _fc_message(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
@@ -192,10 +186,8 @@ class RecordingDecoder:
         return [] if handler is None else handler(arrival_s, msg, name)
 
     def _timesync(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
-        """The FC's TIMESYNC answer to one of our requests: a round trip for the clock."""
-        sent = self._pending_timesync.pop(int(msg.ts1), None)
-        if msg.tc1 != 0 and sent is not None:
-            self.clock.add_timesync(sent, arrival_s - sent, msg.tc1 * 1e-9)
+        """The FC's TIMESYNC: an answer to one of our requests is a round trip for the clock."""
+        self.session.on_message(arrival_s, msg)
         return []
 
     def _attitude(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
@@ -205,29 +197,24 @@ class RecordingDecoder:
 
     def _vehicle_state(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
         """The FC's armed (HEARTBEAT) or landed (EXTENDED_SYS_STATE) state, at arrival (the callers pass only the
-        autopilot's: :data:`_VEHICLE_STATE`)."""
-        ev = mavlink.heartbeat_to_event(msg, arrival_s) if name == "HEARTBEAT" \
-            else mavlink.extended_sys_state_to_event(msg, arrival_s)
-        return [] if ev is None else [ev]
+        autopilot's: :data:`_VEHICLE_STATE`); its heartbeats go to the session too."""
+        if name == "HEARTBEAT":
+            self.session.on_message(arrival_s, msg)
+            ev = mavlink.heartbeat_to_event(msg, arrival_s)
+            return [] if ev is None else [ev]
+        return [mavlink.extended_sys_state_to_event(msg, arrival_s)]
 
     def _system_time(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
         self._fc_time(arrival_s, msg, name)
         return []
 
     def _fc_time(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> float | None:
-        """Map the message's FC boot-clock stamp to the recording clock; detect reboots."""
+        """The message's FC boot-clock stamp through the session (reboot check, clock evidence), mapped onto the
+        recording clock (s); None if it has none."""
         t_fc = mavlink.source_time_s(msg)
         if t_fc is None or not math.isfinite(t_fc):
             return None
-        last = self._last_source_t.get(name)
-        if last is not None and t_fc < last - REBOOT_BACKSTEP_S:
-            self.clock.reset()
-            self._last_source_t.clear()
-            self._pending_timesync.clear()
-            self.counters.fc_reboots += 1
-        self._last_source_t[name] = t_fc
-        self.clock.add_arrival(t_fc, arrival_s)
-        return self.clock.to_local(t_fc)
+        return self.session.fc_time(arrival_s, t_fc)
 
     def _imu(self, arrival_s: float, msg: mavlink.MavMessage, name: str) -> list[SensorEvent]:
         if name != self._imu_type:

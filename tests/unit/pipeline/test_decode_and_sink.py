@@ -103,7 +103,8 @@ def _both_ways(records: list[tuple[float, bytes]]) -> tuple[RecordingDecoder, Re
         else:
             assert got is None and expected == []
     assert by_packet.counters == by_msg.counters
-    assert by_packet.clock.offset_s == by_msg.clock.offset_s
+    assert by_packet.session.clock.offset_s == by_msg.session.clock.offset_s
+    assert by_packet.session.counters == by_msg.session.counters
     return by_msg, by_packet
 
 
@@ -123,7 +124,7 @@ def test_packets_decode_to_the_events_of_their_messages() -> None:
         records += [(t, bytes(m.pack(mav))) for mav, m in msgs]
     by_msg, _ = _both_ways(records)
     assert by_msg.counters.events["imu"] == 30 and by_msg.counters.events["baro"] == 10
-    assert by_msg.clock.quality.source == "timesync"
+    assert by_msg.session.clock.quality.source == "timesync"
 
 
 def test_the_fixture_decodes_alike_from_messages_and_from_packets() -> None:
