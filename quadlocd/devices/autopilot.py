@@ -85,7 +85,15 @@ from quadlocd.protocols.fc_session import (
     Send,
 )
 from quadlocd.protocols.mavlink import MAVLink, MavMessage, new_mav
-from quadlocd.protocols.mavlink_wire import MAGIC_V2, V2_OVERHEAD, crc_ok, decode_plain, packet_msg_id, plain_type
+from quadlocd.protocols.mavlink_wire import (
+    CRC_LEN,
+    MAGIC_V2,
+    V2_OVERHEAD,
+    crc_ok,
+    decode_plain,
+    packet_msg_id,
+    plain_type,
+)
 
 DEFAULT_RATES_HZ: Final[Mapping[int, float]] = {
     mavlink2.MAVLINK_MSG_ID_RAW_IMU: 100.0,
@@ -126,7 +134,7 @@ def parse_unsigned(mav: MAVLink, data: bytes) -> list[tuple[MavMessage, bytes | 
         while pos + V2_OVERHEAD <= n and data[pos] == MAGIC_V2 and not data[pos + 2]:
             end = pos + V2_OVERHEAD + data[pos + 1]
             wt = plain_type(packet_msg_id(data, pos)) if end <= n else None
-            if wt is None or not crc_ok(data, pos, wt.crc_extra):
+            if wt is None or not crc_ok(data, pos, end - CRC_LEN, wt.crc_extra):
                 break
             packet = data[pos:end]
             out.append((decode_plain(packet, wt), packet))

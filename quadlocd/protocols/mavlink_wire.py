@@ -8,7 +8,8 @@ is sent low byte first. MAVLink 2 drops the trailing zero bytes of a payload (on
 
 This module holds:
 
-- the header, length and CRC checks (:func:`packet_length`, :func:`packet_header`, :func:`crc_ok`);
+- the header, length and CRC checks (:func:`packet_length`, :func:`packet_header`, :func:`crc_offset`,
+  :func:`crc_ok`);
 - the decoding by template: a *plain* type (no array or string field: the IMU, barometer,
   attitude, clock and heartbeat messages) is unpacked by its precompiled ``struct`` and built
   from the attributes of its first message instead of through pymavlink's constructor
@@ -90,11 +91,17 @@ def checksum(body: bytes | bytearray, crc_extra: bytes) -> int:
     return crc16_mcrf4xx(crc_extra, crc16_mcrf4xx(body))
 
 
-def crc_ok(buf: bytes | bytearray, start: int, crc_extra: bytes) -> bool:
-    """Whether the whole MAVLink 1 or 2 packet whose magic is at ``start`` in ``buf`` carries the right CRC for
-    its type's ``crc_extra`` (:attr:`WireType.crc_extra`); the signature of a signed packet is not checked."""
-    body_end = start + (HEADER_V2 if buf[start] == MAGIC_V2 else HEADER_V1) + buf[start + 1]
-    return checksum(buf[start + 1 : body_end], crc_extra) == buf[body_end] | buf[body_end + 1] << 8
+def crc_offset(buf: bytes | bytearray, offset: int = 0) -> int:
+    """Offset in ``buf`` of the CRC (the payload's end) of the MAVLink 1 or 2 packet whose header is at ``offset``."""
+    return offset + (HEADER_V2 if buf[offset] == MAGIC_V2 else HEADER_V1) + buf[offset + 1]
+
+
+def crc_ok(buf: bytes | bytearray, start: int, body_end: int, crc_extra: bytes) -> bool:
+    """Whether the whole packet whose magic is at ``start`` in ``buf`` and whose CRC is at ``body_end``
+    (:func:`crc_offset`) carries the right CRC for its type's ``crc_extra`` (:attr:`WireType.crc_extra`); the
+    signature of a signed packet is not checked."""
+    # checksum() written out: one call less for each record of a replay
+    return crc16_mcrf4xx(crc_extra, crc16_mcrf4xx(buf[start + 1 : body_end])) == buf[body_end] | buf[body_end + 1] << 8
 
 
 # --------------------------------------------------------------------------------------------

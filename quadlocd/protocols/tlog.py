@@ -35,11 +35,13 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from quadlocd.core.errors import InputError
 from quadlocd.protocols.mavlink import MAVLink, MavMessage, new_mav
 from quadlocd.protocols.mavlink_wire import (
+    CRC_LEN,
+    HEADER_V2,
     MAGIC_V1,
     MAGIC_V2,
     MAX_PACKET_LEN,
-    V2_OVERHEAD,
     WireType,
+    crc_offset,
     crc_ok,
     decode_plain,
     packet_length,
@@ -314,7 +316,7 @@ class TlogReader:
         wt = wire_type(packet_msg_id(buf, p))
         if wt is None:
             return (_Kind.NOT_A_RECORD, 0, 0) if jump else (_Kind.UNKNOWN_ID, total, t_usec)
-        if not crc_ok(buf, p, wt.crc_extra):
+        if not crc_ok(buf, p, crc_offset(buf, p), wt.crc_extra):
             return (_Kind.NOT_A_RECORD, 0, 0) if jump else (_Kind.BAD_CRC, total, t_usec)
         return (_Kind.JUMP if jump else _Kind.OK), total, t_usec
 
@@ -435,10 +437,11 @@ class TlogReader:
                     if entry is None:
                         break
                     p = i + _TIME_LEN
+                    body_end = p + HEADER_V2 + length
                     wt = entry[0]
-                    if not crc_ok(buf, p, wt.crc_extra):
+                    if not crc_ok(buf, p, body_end, wt.crc_extra):
                         break
-                    i = p + V2_OVERHEAD + length
+                    i = body_end + CRC_LEN
                     packet = buf[p:i]
                     stats.records += 1
                     ref = t_usec
