@@ -257,8 +257,11 @@ TUNNEL_KEY: Final = slice(5, 12)
 (3 bytes), payload_type (2 bytes, little-endian); see :func:`tunnel_key`."""
 
 _TUNNEL_FIELDS = struct.Struct("<HBBB")  # payload_type, target_system, target_component, payload_length
-_TUNNEL_DATA = HEADER_V2 + _TUNNEL_FIELDS.size
+_TUNNEL_FIELDS_LEN: Final = 5
+_TUNNEL_DATA: Final = HEADER_V2 + _TUNNEL_FIELDS_LEN
 """Offset of the payload bytes in a MAVLink 2 TUNNEL packet."""
+_TUNNEL_LENGTH_AT: Final = _TUNNEL_DATA - 1
+"""Offset of payload_length in a MAVLink 2 TUNNEL packet."""
 _TUNNEL_CRC_EXTRA = bytes((mavlink2.MAVLink_tunnel_message.crc_extra,))
 _TUNNEL_ID_BYTES = TUNNEL_ID.to_bytes(3, "little")
 
@@ -307,9 +310,9 @@ def tunnel_payload(packet: bytes) -> bytes | None:
     The fast path of a recording's device reads: the caller has matched :data:`TUNNEL_KEY`.
     """
     n = packet[1]
-    if n < _TUNNEL_FIELDS.size or (length := packet[_TUNNEL_DATA - 1]) > TUNNEL_MAX_PAYLOAD:
+    if n < _TUNNEL_FIELDS_LEN or (length := packet[_TUNNEL_LENGTH_AT]) > TUNNEL_MAX_PAYLOAD:
         return None
-    if length + _TUNNEL_FIELDS.size <= n:
+    if length + _TUNNEL_FIELDS_LEN <= n:
         return packet[_TUNNEL_DATA : _TUNNEL_DATA + length]
     data = packet[_TUNNEL_DATA : HEADER_V2 + n]
     return data + bytes(length - len(data))
@@ -324,11 +327,11 @@ def untunnel_packet(packet: bytes) -> tuple[int, bytes] | None:
     if packet[0] != MAGIC_V2 or packet_msg_id(packet) != TUNNEL_ID:
         return None
     body_end = HEADER_V2 + packet[1]
-    if body_end - HEADER_V2 >= _TUNNEL_FIELDS.size:
+    if body_end - HEADER_V2 >= _TUNNEL_FIELDS_LEN:
         payload_type, _, _, length = _TUNNEL_FIELDS.unpack_from(packet, HEADER_V2)
     else:
         head = packet[HEADER_V2:body_end]
-        payload_type, _, _, length = _TUNNEL_FIELDS.unpack(head + bytes(_TUNNEL_FIELDS.size - len(head)))
+        payload_type, _, _, length = _TUNNEL_FIELDS.unpack(head + bytes(_TUNNEL_FIELDS_LEN - len(head)))
     if length > TUNNEL_MAX_PAYLOAD:
         raise DecodeError(f"TUNNEL payload_length {length} exceeds {TUNNEL_MAX_PAYLOAD}")
     data = bytes(packet[_TUNNEL_DATA : min(_TUNNEL_DATA + length, body_end)])
