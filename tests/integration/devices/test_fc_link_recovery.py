@@ -25,14 +25,15 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as m2
 
-from quadlocd.devices.autopilot import AutopilotLink
-from quadlocd.devices.reconnect import LinkState
+from quadlocd.devices.autopilot import RETRY_MAX_S, AutopilotLink
+from quadlocd.devices.reconnect import JITTER, LinkState
 from quadlocd.logsetup import setup_logging
 from tests.integration.devices.test_autopilot_link import RATES, FakeFc, PtyLink, free_udp_port
 from tests.integration.devices.waiting import wait_until
 
-DOWN_S = 6.0
-"""How long the peer stays away (long enough for the backoff to reach its 5 s ceiling once)."""
+AWAY_TIMEOUT_S = 10.0
+"""The longest the peer may have to stay away before the link is in its long-absence state (:func:`_away_long`);
+that takes about 3 s."""
 RECOVER_S = 5.0
 MAX_CPU_FRACTION = 0.01
 MAX_LINES_PER_MIN = 100
@@ -158,6 +159,20 @@ def _stop(fc: FakeFc) -> None:
     fc.join()
 
 
+def _away_long(link: AutopilotLink, kind: str) -> bool:
+    """Whether the link is where any longer absence of the peer leaves it, so the peer may come back now.
+
+    TCP and serial: retrying with the backoff at its ceiling, i.e. waiting ``RETRY_MAX_S`` (+-JITTER) before the next
+    attempt (after 0.2, 0.4, 0.8 and 1.6 s: about 3 s after the loss); the uncapped delay before is at most
+    1.6 s x (1 + JITTER), below this band. Coming back at the start of that wait is the slowest case of recovery:
+    the whole capped delay passes before the link tries again. UDP (nothing to reopen): the heartbeat timeout has
+    passed, the link no longer counts the FC alive, and heartbeats resuming count as a reboot."""
+    if kind == "udp":
+        return not link.fc_alive
+    delay = link.health.retry_delay_s
+    return link.health.state is LinkState.WAITING and delay is not None and delay >= RETRY_MAX_S * (1.0 - JITTER)
+
+
 async def _run(peer: Peer, check: Callable[[AutopilotLink, dict[str, Any], FakeFc], Awaitable[None]]) -> None:
     seen: dict[str, Any] = {"imu": 0, "link_up": 0, "reboots": []}
 
@@ -197,12 +212,15 @@ def test_the_link_comes_back_when_the_peer_does_and_is_quiet_meanwhile(kind: str
         capfd.readouterr()
         peer.down()
         cpu0, wall0 = time.process_time(), time.monotonic()
-        await asyncio.sleep(DOWN_S)
-        figures["cpu"] = (time.process_time() - cpu0) / (time.monotonic() - wall0)
+        # (polled every 0.25 s: the test's own wake-ups are part of the CPU figure)
+        await wait_until(lambda: _away_long(link, kind), timeout=AWAY_TIMEOUT_S, interval=0.25,
+                         what="the backoff at its ceiling" if kind != "udp" else "the FC heartbeat timeout")
+        figures["down_s"] = time.monotonic() - wall0
+        figures["cpu"] = (time.process_time() - cpu0) / figures["down_s"]
         out, err = capfd.readouterr()
-        figures["lines_per_min"] = len((out + err).splitlines()) * 60.0 / DOWN_S
+        figures["lines_per_min"] = len((out + err).splitlines()) * 60.0 / figures["down_s"]
         if kind != "udp":
-            assert link.health.state is not LinkState.CONNECTED  # it noticed the end
+            assert link.health.state is not LinkState.CONNECTED  # it noticed the end (on UDP: fc_alive above)
         imu_before = seen["imu"]
         back = time.monotonic()
         new_fc = await peer.up()
