@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from quadlocd import cli
+from quadlocd.doctor import param_client, session
 from quadlocd.protocols import mavlink
 from quadlocd.sim.bench_fc import BenchFlightController
 from quadlocd.sim.fake_params import FakeParameters
@@ -24,6 +25,17 @@ ROOT = Path(__file__).resolve().parents[3]
 PARM = (ROOT / "configs" / "ardupilot-externalnav.parm").read_text()
 SITL_PARM = (ROOT / "sitl" / "sitl.parm").read_text()
 DURATION = "2"
+PARAM_TIMEOUT_S = 0.2
+"""The doctor's wait for each PARAM_VALUE here (``param_client.TIMEOUT_S``, 0.5 s, is for radios and busy FCs).
+A parameter this firmware lacks is never answered, so each doctor run waits ATTEMPTS x this for the absent
+ones (4.6 has no ARMING_SKIPCHK, 4.7 no ARMING_CHECK, no firmware both SRn_* and MAVn_*): 2 x 1.5 s a run with
+the default. The bench FC answers on 127.0.0.1 within milliseconds, and an answer that comes late still resolves
+the next attempt's wait, so a parameter it has gets ATTEMPTS x 0.2 s."""
+
+
+@pytest.fixture(autouse=True)
+def _quick_parameter_timeout(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(param_client, "TIMEOUT_S", PARAM_TIMEOUT_S)
 
 
 class RunningFc:
@@ -186,7 +198,10 @@ def test_firmware_4_7_names_and_another_origin_and_no_timesync(tmp_path):
     assert got["time"]["status"] == "FAIL" and got["param VISO_DELAY_MS"]["status"] == "n/a"
 
 
-def test_no_flight_controller_and_a_bad_config_exit_2(tmp_path, capsys):
+def test_no_flight_controller_and_a_bad_config_exit_2(tmp_path, capsys, monkeypatch):
+    # (the doctor gives up after CONNECT_TIMEOUT_S, 5 s, without a heartbeat; nothing answers here, so 1 s
+    # shows the same: the FC's heartbeat comes at 1 Hz, the wait is for the first one)
+    monkeypatch.setattr(session, "CONNECT_TIMEOUT_S", 1.0)
     code, report = _doctor(_config(tmp_path, free_udp_port()))
     assert code == 2 and "no heartbeat from the flight controller" in report["error"]
     bad = tmp_path / "bad.toml"
