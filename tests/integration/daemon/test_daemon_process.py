@@ -17,8 +17,12 @@ from quadlocd.protocols.tlog import TlogReader
 from quadlocd.sim.harness import Harness
 from quadlocd.sim.scenario import Scenario
 from quadlocd.sim.simulate import Flight
+from tests.integration.devices.waiting import wait_until
 
 from .conftest import recordings
+
+FEEDING = 120
+"""VISION_POSITION_ESTIMATEs the FC has received when the daemon is stopped: 4 s of the 30 Hz stream (> 90 asked)."""
 
 
 def test_sigterm_mid_flight_shuts_down_cleanly_within_a_second(tmp_path: Path, demo_scenario: Scenario,
@@ -43,7 +47,9 @@ def test_sigterm_mid_flight_shuts_down_cleanly_within_a_second(tmp_path: Path, d
                 head += line
             await asyncio.sleep(0.5)
             flight = asyncio.get_running_loop().create_task(h.run())
-            await asyncio.sleep(12.0)  # aligned and feeding the FC by now
+            # aligned and feeding the FC (from ~2.5 s into the flight; a fixed 12 s wait before)
+            await wait_until(lambda: h.fc_log is not None and len(h.fc_log.vision) >= FEEDING, timeout=30.0,
+                             what=f"{FEEDING} estimates at the FC")
             proc.send_signal(signal.SIGTERM)
             t_term = time.time()
             started = time.monotonic()
@@ -75,6 +81,12 @@ def test_sigterm_mid_flight_shuts_down_cleanly_within_a_second(tmp_path: Path, d
     assert sum(1 for r in records if r.msg is not None and r.msg.get_type() == "VISION_POSITION_ESTIMATE") > 90
 
 
+SIGNING_FLIGHT_S = 10.0
+"""Flight seconds of each signing case (2 s of wall time; 20 s before). The estimates start ~2.5 s into the flight,
+so a signed link delivers ~230 of them (> 100 asked), an unsigned or wrongly keyed FC has its ~2100 messages
+refused by the daemon (> 100), and an unsigned daemon ~460 packets refused by the FC (> 100)."""
+
+
 @pytest.mark.parametrize("case", ["signed", "fc unsigned", "fc wrong key", "daemon unsigned"])
 def test_mavlink2_signing_end_to_end(tmp_path: Path, demo_scenario: Scenario, demo_flight: Flight, case: str) -> None:
     """With a key both ways the FC gets the estimates; any other combination gets nothing through."""
@@ -83,8 +95,8 @@ def test_mavlink2_signing_end_to_end(tmp_path: Path, demo_scenario: Scenario, de
     key = bytes(range(32))
     fc_key = {"signed": key, "fc unsigned": None, "fc wrong key": bytes(32 - i for i in range(32)),
               "daemon unsigned": key}[case]
-    h = Harness(demo_scenario, 2, tmp_path, speedup=5.0, duration_s=20.0, flow=False, flight=demo_flight,
-                signing_key=fc_key)
+    h = Harness(demo_scenario, 2, tmp_path, speedup=5.0, duration_s=SIGNING_FLIGHT_S, flow=False,
+                flight=demo_flight, signing_key=fc_key)
     cfg = h.config()
     if case == "daemon unsigned":
         cfg = cfg.model_copy(update={"mavlink": cfg.mavlink.model_copy(update={"signing_key_file": ""})})
