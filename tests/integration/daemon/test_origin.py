@@ -32,7 +32,10 @@ from tests.integration.devices.waiting import wait_until
 from .conftest import run_with_daemon
 
 SPEEDUP = 4.0
-DURATION_S = 4.0 * SPEEDUP * ORIGIN_RETRY_S  # four retry periods of wall time: the second attempt has room
+DURATION_S = 3.0 * SPEEDUP * ORIGIN_RETRY_S
+"""Three retry periods of wall time (6 s; four before): the first attempt comes with the FC's first heartbeats, well
+inside the first period, so the second (which the lost-announcement test needs) has a period and more of room, and
+a daemon that asked again after an answer would have asked at least twice more (what the other test rules out)."""
 
 
 def _harness(tmp_path: Path, scenario: Scenario, flight: Flight, **kw: object) -> Harness:
