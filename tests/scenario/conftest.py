@@ -46,7 +46,10 @@ class Replayed:
 
 def replay_flight(flight: Flight, cfg: Config, strategy: str | None = None,
                   outages: OutageSchedule | None = None) -> Replayed:
-    """Replay a simulated flight's records through the real pipeline (as ``quadlocd replay`` does)."""
+    """Replay a simulated flight's records through the real pipeline as ``quadlocd replay`` does: the messages the
+    decoder reads go to it undecoded (:meth:`ReplayRun.feed_packet`, what the tlog reader leaves raw for it), any
+    other through pymavlink. (Each packet through pymavlink's parser, as before, cost a third of the replay and gave
+    the same estimates; unlike a recording's, the timestamps keep their low 2 bits.)"""
     out = io.StringIO()
     run = ReplayRun(cfg, out, strategy, outages)
     statuses: list[AidStatus] = []
@@ -60,9 +63,9 @@ def replay_flight(flight: Flight, cfg: Config, strategy: str | None = None,
     run.estimator.handle = observed  # type: ignore[method-assign]
     mav = new_mav(255, 0)
     for t_usec, packet in flight.records:
-        msgs = mav.parse_buffer(packet) or []
-        for msg in msgs:
-            run.feed(t_usec * 1e-6, msg)
+        if not run.feed_packet(t_usec * 1e-6, packet):
+            for msg in mav.parse_buffer(packet) or []:
+                run.feed(t_usec * 1e-6, msg)
     run.finish()
     out.seek(0)
     est = np.genfromtxt(out, delimiter=",", names=True, dtype=None, encoding=None)
