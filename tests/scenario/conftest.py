@@ -15,7 +15,7 @@ from quadlocd.core.outputs import AidStatus
 from quadlocd.evaluation.outages import OutageSchedule
 from quadlocd.protocols.mavlink import new_mav
 from quadlocd.replay import ReplayRun
-from quadlocd.sim.scenario import scenario_from_dict
+from quadlocd.sim.scenario import load_scenario, scenario_from_dict
 from quadlocd.sim.simulate import Flight, installation_config, simulate_flight
 
 
@@ -96,13 +96,13 @@ def laps(repeat: int = 2, faults: dict[str, Any] | None = None, **extra: Any) ->
 
 @pytest.fixture(scope="session")
 def simulate():
-    """Simulate a scenario dict with a seed, memoised for the session."""
+    """Simulate a scenario (a dict, or the name of a built-in one) with a seed, memoised for the session."""
     cache: dict[tuple[str, int], tuple[Flight, Config]] = {}
 
-    def run(data: dict[str, Any], seed: int) -> tuple[Flight, Config]:
+    def run(data: dict[str, Any] | str, seed: int) -> tuple[Flight, Config]:
         key = (repr(data), seed)
         if key not in cache:
-            sc = scenario_from_dict(data)
+            sc = load_scenario(data) if isinstance(data, str) else scenario_from_dict(data)
             cache[key] = (simulate_flight(sc, seed), installation_config(sc))
         return cache[key]
 

@@ -13,8 +13,6 @@ import numpy as np
 import pytest
 
 from quadlocd.config import Config
-from quadlocd.sim.scenario import load_scenario
-from quadlocd.sim.simulate import installation_config, simulate_flight
 from tests.scenario.conftest import replay_flight
 from tests.scenario.test_flights_unlike_the_papers import _figures
 
@@ -29,11 +27,9 @@ Figures = dict[str, object]
 
 
 @pytest.fixture(scope="module")
-def strafe() -> tuple[Figures, Figures, int]:
-    sc = load_scenario("strafe")
-    flight = simulate_flight(sc, 1)
-    cfg = installation_config(sc)
-    outages = [(float(a), float(b)) for a, b in sc.faults.ultrasonic_outages]
+def strafe(simulate) -> tuple[Figures, Figures, int]:
+    flight, cfg = simulate("strafe", 1)  # (test_flights_unlike_the_papers flies it too)
+    outages = [(float(a), float(b)) for a, b in flight.scenario.faults.ultrasonic_outages]
     with_drag = replay_flight(flight, _variant(cfg, drag=True))
     without = replay_flight(flight, _variant(cfg, drag=False))
     return _figures(with_drag, outages), _figures(without, outages), with_drag.run.estimator.counters.fused["drag"]

@@ -13,8 +13,6 @@ import pytest
 from scipy.stats import chi2
 
 from quadlocd.config import Config
-from quadlocd.sim.scenario import load_scenario
-from quadlocd.sim.simulate import installation_config, simulate_flight
 from tests.scenario.conftest import Replayed, replay_flight
 
 SETTLE_S = 5.0
@@ -47,11 +45,9 @@ def _figures(r: Replayed, outages: list[tuple[float, float]]) -> dict[str, objec
 
 
 @pytest.mark.parametrize("name", ["strafe", "mixed"])
-def test_zeros_the_flight_violates_cost_nothing(name: str) -> None:
-    sc = load_scenario(name)
-    flight = simulate_flight(sc, 1)
-    cfg = installation_config(sc)
-    outages = [(float(a), float(b)) for a, b in sc.faults.ultrasonic_outages]
+def test_zeros_the_flight_violates_cost_nothing(name: str, simulate) -> None:
+    flight, cfg = simulate(name, 1)  # (the strafe flight is test_drag_aiding's too)
+    outages = [(float(a), float(b)) for a, b in flight.scenario.faults.ultrasonic_outages]
     replayed = replay_flight(flight, cfg)
     ours = _figures(replayed, outages)
     plain = _figures(replay_flight(flight, _without_zeros(cfg)), outages)
