@@ -22,9 +22,7 @@ GARBAGE_S = 25.0
 UNPLUGGED = (30.0, 33.0)
 I2C_ERRORS = (45.0, 47.0)
 LINK_LOST = (60.0, 61.0)
-DURATION_S = 75.0
-"""The last window checked ends 5 s after the link loss, at 66 s; 9 s more for the counts of notices to settle
-(105 s before: nothing after 66 s was checked)."""
+DURATION_S = 105.0
 
 
 @pytest.fixture(scope="module")
