@@ -183,10 +183,12 @@ def test_mode_sigma_and_trust_horizon_reach_the_fc_as_named_values_at_1_hz(flown
         recent = (sol_t <= t) & (sol_t >= t - 2.0)
         assert value == -1.0 or value in sol_mode[recent], (t, value)
     assert got["QL_MODE"][0][1] == -1.0 and sum(v == -1.0 for _, v, _ in got["QL_MODE"]) <= 0.1 * len(t_mode)
-    trust = {round(t): v for t, v, _ in got["QL_TRUST"]}
-    modes = {round(t): v for t, v, _ in got["QL_MODE"]}
-    assert all(trust[k] == -1.0 for k in trust if modes.get(k) != 2.0)
+    # the values of one tick are sent together: pair each QL_TRUST with the QL_MODE received closest to it (not by
+    # rounded seconds, which a tick at x.5 s on a loaded host can skip or repeat)
+    mode_v = np.array([v for _, v, _ in got["QL_MODE"]])
+    trust = [(t, v, float(mode_v[np.argmin(np.abs(t_mode - t))])) for t, v, _ in got["QL_TRUST"]]
+    assert all(abs(t - t_mode[np.argmin(np.abs(t_mode - t))]) < 0.2 for t, _, _ in trust)
+    assert all(v == -1.0 for _, v, m in trust if m != 2.0)
     # in the outage: dead reckoning, and the trust horizon running out
-    in_outage = [k for k in range(int(OUTAGE[0]) + 2, int(OUTAGE[1])) if modes.get(k) == 2.0 and k in trust]
-    horizon = np.array([trust[k] for k in in_outage])
+    horizon = np.array([v for t, v, m in trust if OUTAGE[0] + 2.0 <= t < OUTAGE[1] and m == 2.0])
     assert len(horizon) >= 5 and np.all(horizon >= 0.0) and horizon[-1] < horizon[0], horizon
