@@ -68,10 +68,6 @@ class DragLearner:
         self.theta: Array | None = None
         """``[k, k w_N, k w_E]`` (1/s, m/s^2, m/s^2), None before a fit."""
 
-    def reset(self) -> None:
-        """Forget everything learned (a new vehicle or installation)."""
-        self.__init__()  # type: ignore[misc]
-
     def add(self, t: float, f_b: Array, v_b: Array, c_nb: Array) -> None:
         """One aided epoch at ``t``: mean specific force less bias ``f_b`` (m/s^2, FRD x and y), mean ground
         velocity on the body axes ``v_b`` (m/s, x and y) and the mean body-to-NED DCM ``c_nb`` (3, 3)."""
@@ -140,7 +136,7 @@ def drag_velocity(learner: DragLearner, f_b: Array, b_a: Array, v_b_pred: Array,
     c_bn = c_nb.T
     H = np.zeros((2, N_STATES))
     H[:, DV] = c_bn[:2]
-    w_n = np.array([kw_n / k, kw_e / k, 0.0])
+    w_n = np.array([*learner.wind_n(), 0.0])
     H[:, PSI] = c_bn[:2] @ skew(w_n - np.asarray(v_n, dtype=float))  # -C_bn [v_air x] (body_velocity's form)
     H[0, BA.start] = 1.0 / k
     H[1, BA.start + 1] = 1.0 / k

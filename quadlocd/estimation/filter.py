@@ -228,6 +228,8 @@ class Estimator:
         """Where the non-holonomic zeros hold, learned while aided; kept across restarts."""
         self._drag = DragLearner()
         """The rotor drag and the draft, learned while aided (:mod:`drag`); kept across restarts."""
+        self._drag_on = params.drag_aiding and params.strategy.position_updates
+        """Whether the drag is learned and fused at all (``full`` with ``drag_aiding``)."""
         self._handlers: dict[type, Callable[[Any], list[Output]]] = {
             ImuEvent: self._imu, BeaconPositionsEvent: self._beacon_positions, BaroEvent: self._baro,
             AttitudeEvent: self._attitude, MagEvent: self._mag, FlowEvent: self._flow, RangesEvent: self._ranges,
@@ -452,11 +454,13 @@ class Estimator:
         if still and self.p.zupt and ev.t >= self._next_zupt_t:
             self._next_zupt_t = ev.t + _ZUPT_PERIOD_S
             out += self._zero_motion(ev)
-        self._f_sum += ev.f_b
-        self._f_count += 1
+        if self._drag_on:
+            self._f_sum += ev.f_b
+            self._f_count += 1
         if ev.t >= self._next_velocity_t:
             self._next_velocity_t = ev.t + 1.0 / self.p.velocity_update_hz
-            out += self._drag_epoch(ev.t)
+            if self._drag_on:
+                out += self._drag_epoch(ev.t)
             out += self._velocity(ev.t, still)
         self._check_health(ev.t)
         out.append(self._solution())
@@ -791,7 +795,7 @@ class Estimator:
         self._f_sum = np.zeros(3)
         self._f_count = 0
         self._drag_samples.clear()
-        if not (self.p.drag_aiding and self.p.strategy.position_updates) or self._ground.on_ground(t):
+        if self._ground.on_ground(t):
             return []
         if self._aided(t):
             self._drag.add(t, f_mean - self.state.b_a, v_b, c_mean)
@@ -803,7 +807,7 @@ class Estimator:
 
     def _wind_along_tube(self, c_nb: Array) -> float:
         """The learned draft's component along the flow tube (m/s; 0 before the drag fit is ready)."""
-        if not (self.p.drag_aiding and self._drag.ready()):
+        if not (self._drag_on and self._drag.ready()):
             return 0.0
         w = self._drag.wind_n()
         return float(self._axes[0] @ (c_nb.T @ np.array([w[0], w[1], 0.0])))
