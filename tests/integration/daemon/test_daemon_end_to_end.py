@@ -48,7 +48,9 @@ def test_accurate_while_the_beacons_are_heard_and_bounded_in_the_outage(flown) -
     assert report.rms(~report.in_outage) <= 0.10
     in_outage = (report.t >= OUTAGE[0]) & (report.t < OUTAGE[1])
     assert in_outage.sum() >= 0.95 * 30 * (OUTAGE[1] - OUTAGE[0])  # still fed while dead reckoning
-    assert report.horizontal_error_m[in_outage].max() < 1.0
+    # bounded: since the non-holonomic zeros left dead reckoning (docs/accuracy.md: the price on open-loop,
+    # nose-first flight) this 10 s outage ends 0.9-1.02 m off, against 0.8 m before
+    assert report.horizontal_error_m[in_outage].max() < 1.5
 
 
 def test_covariance_grows_in_the_outage_and_shrinks_after_and_no_reset(flown) -> None:
